@@ -1,0 +1,327 @@
+"""Typed pipeline configuration: YAML (``yaml.safe_load``) into dataclasses.
+
+Unknown keys and wrong types are errors naming the key and the file. CLI flags are applied with
+:func:`override`. :func:`to_dict` gives the resolved settings written into ``dataset.yaml``.
+
+The pipeline file has datagen's sections (below) and innovcnn's (``pvnet``, ``innov``, ``evaluate``),
+which innovcnn parses with the same :func:`from_dict`; datagen keeps them as plain mappings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Union
+
+import yaml
+
+__all__ = [
+    "ConfigError", "from_dict", "to_dict", "load_pipeline", "override", "PipelineConfig", "ObjectConfig",
+    "CameraConfig", "KeypointConfig", "RenderConfig", "LightingConfig", "MaterialConfig", "PoseConfig",
+    "BackgroundConfig", "SplitConfig", "FuseConfig", "GenerateConfig", "LINEMOD_K",
+]
+
+LINEMOD_K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown or of the wrong type. The message names key and file."""
+
+
+# ----------------------------------------------------------------------------------------------- sections
+
+
+@dataclass
+class CameraConfig:
+    width: int = 640
+    height: int = 480
+    K: list = field(default_factory=lambda: [list(r) for r in LINEMOD_K])  # 3x3, pixels
+
+
+@dataclass
+class ObjectConfig:
+    id: int
+    mesh: str                          # path, relative to the pipeline file
+    name: str = ""
+    units: Optional[str] = None        # "mm" or "m"; None: guessed from the size, with a warning
+    texture: Optional[str] = None      # texture image for an OBJ whose .mtl names none
+    symmetries_discrete: list = field(default_factory=list)    # BOP: list of 16-float 4x4 (mm)
+    symmetries_continuous: list = field(default_factory=list)  # BOP: [{"axis": [..], "offset": [..]}]
+
+
+@dataclass
+class KeypointConfig:
+    num_fps: int = 8
+    include_center: bool = True
+
+
+@dataclass
+class LightingConfig:
+    ambient: list = field(default_factory=lambda: [0.15, 0.5])           # range, 0..1
+    num_lights: list = field(default_factory=lambda: [1, 4])             # inclusive range
+    intensity: list = field(default_factory=lambda: [1.5, 5.0])          # directional, W/m^2
+    point_intensity: list = field(default_factory=lambda: [2.0, 12.0])   # point lights, W (scaled by distance^2)
+    temperature_k: list = field(default_factory=lambda: [3000.0, 9000.0])
+    point_fraction: float = 0.5                                          # chance a light is a point light
+
+
+@dataclass
+class MaterialConfig:
+    metallic: list = field(default_factory=lambda: [0.0, 0.2])
+    roughness: list = field(default_factory=lambda: [0.4, 1.0])
+    color_gain: list = field(default_factory=lambda: [0.8, 1.2])        # multiplies base colour
+
+
+@dataclass
+class RenderConfig:
+    platform: str = "egl"              # egl | osmesa (env DATAGEN_GL_PLATFORM overrides the default)
+    msaa: bool = False
+    edge_blend_px: float = 1.0         # gaussian sigma of the alpha edge when pasting on a background
+    recreate_every: int = 0            # 0: never; OSMesa default 300 (see render.py)
+    lighting: LightingConfig = field(default_factory=LightingConfig)
+    material: MaterialConfig = field(default_factory=MaterialConfig)
+
+
+@dataclass
+class PoseConfig:
+    sampler: str = "sphere"            # sphere | scene_gt
+    elevation_deg: list = field(default_factory=lambda: [-90.0, 90.0])
+    inplane_deg: list = field(default_factory=lambda: [-180.0, 180.0])
+    distance_mm: list = field(default_factory=lambda: [500.0, 1100.0])
+    center_window: list = field(default_factory=lambda: [0.15, 0.15, 0.85, 0.85])  # x0, y0, x1, y1 in [0, 1]
+    min_visible_fraction: float = 0.7  # of the projected silhouette kept inside the image
+    scene_gt: Optional[str] = None     # BOP scene_gt.json, for sampler: scene_gt
+    jitter_deg: float = 5.0
+    jitter_mm: float = 10.0
+
+
+@dataclass
+class BackgroundConfig:
+    source: str = "procedural"         # procedural | a folder of photos (searched recursively)
+    test_source: Optional[str] = None  # backgrounds of the test split; None: kept apart by seed
+
+
+@dataclass
+class SplitConfig:
+    count: int = 0                     # images per object
+
+
+@dataclass
+class FuseConfig:
+    count: int = 0                     # images in which each object appears
+    source: str = "train_render"       # train_render, or a path to a BOP split (scene folders)
+    source_objects: list = field(default_factory=list)  # restrict pool; empty: all
+    distractors: int = 0
+    min_visible_fraction: float = 0.25
+    on_low_visibility: str = "redraw"  # redraw | drop
+    max_truncation: float = 0.3
+    blending: list = field(default_factory=lambda: ["none", "gaussian", "box", "motion", "poisson"])
+    brightness: float = 0.2
+    contrast: float = 0.2
+    hue_deg: float = 8.0
+    noise_std: float = 4.0
+    instances_per_image: list = field(default_factory=lambda: [0, 0])  # [min, max]; 0: all objects once
+
+
+@dataclass
+class GenerateConfig:
+    workers: int = 2
+    backend: str = "loky"              # loky | dask
+    scheduler: Optional[str] = None    # dask scheduler address; None: a LocalCluster
+    shard_size: int = 250
+    scene_size: int = 1000
+    jpeg_quality: int = 95
+
+
+@dataclass
+class PipelineConfig:
+    objects: list                      # of ObjectConfig
+    seed: int = 0
+    output: str = "out/dataset"
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    keypoints: KeypointConfig = field(default_factory=KeypointConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    poses: PoseConfig = field(default_factory=PoseConfig)
+    backgrounds: BackgroundConfig = field(default_factory=BackgroundConfig)
+    train_render: SplitConfig = field(default_factory=lambda: SplitConfig(10000))
+    train_fuse: FuseConfig = field(default_factory=lambda: FuseConfig(10000))
+    test: SplitConfig = field(default_factory=lambda: SplitConfig(200))
+    generate: GenerateConfig = field(default_factory=GenerateConfig)
+    # innovcnn's sections, parsed there
+    pvnet: dict = field(default_factory=dict)
+    innov: dict = field(default_factory=dict)
+    evaluate: dict = field(default_factory=dict)
+    base_dir: str = "."                # folder of the pipeline file (not a YAML key)
+
+
+_LIST_ITEM_TYPES = {(PipelineConfig, "objects"): ObjectConfig}
+_NOT_KEYS = {"base_dir"}
+
+
+# ----------------------------------------------------------------------------------------------- loading
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _check(value: Any, tp: Any, key: str, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _check(value, inner[0], key, where)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: key '{key}' must be a mapping, got {type(value).__name__}")
+        return from_dict(tp, value, where, prefix=key + ".")
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: key '{key}' must be a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: key '{key}' must be an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: key '{key}' must be true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: key '{key}' must be a string, got {value!r}")
+        return value
+    if tp is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: key '{key}' must be a list, got {value!r}")
+        return value
+    if tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: key '{key}' must be a mapping, got {value!r}")
+        return value
+    return value
+
+
+def from_dict(cls: type, data: dict, where: str = "<config>", prefix: str = ""):
+    """Build dataclass ``cls`` from ``data``; unknown keys, missing required keys, wrong types raise
+    :class:`ConfigError` naming ``prefix + key`` and ``where`` (the file)."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: '{prefix.rstrip('.') or 'top level'}' must be a mapping")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in _NOT_KEYS}
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        raise ConfigError(f"{where}: unknown key '{prefix}{unknown[0]}' (known: {', '.join(sorted(fields))})")
+    kwargs = {}
+    for name, f in fields.items():
+        key = prefix + name
+        if name not in data:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise ConfigError(f"{where}: missing required key '{key}'")
+            continue
+        value = _check(data[name], hints[name], key, where)
+        item_cls = _LIST_ITEM_TYPES.get((cls, name))
+        if item_cls is not None:
+            value = [_check(v, item_cls, f"{key}[{i}]", where) for i, v in enumerate(value)]
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def to_dict(cfg) -> dict:
+    """The resolved settings as plain YAML-able data (without ``base_dir``)."""
+    out = dataclasses.asdict(cfg)
+    for k in _NOT_KEYS:
+        out.pop(k, None)
+    return out
+
+
+def load_yaml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: pipeline file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}:{line} is not valid YAML ({getattr(exc, 'problem', exc)})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the pipeline must be a mapping of sections")
+    return data
+
+
+def load_pipeline(path: str | Path) -> PipelineConfig:
+    """Read and validate a pipeline YAML file. Relative paths in it are resolved later against
+    ``cfg.base_dir`` (the file's folder) with :func:`resolve_path`."""
+    path = Path(path)
+    cfg = from_dict(PipelineConfig, load_yaml(path), str(path))
+    cfg.base_dir = str(path.resolve().parent)
+    validate(cfg, str(path))
+    return cfg
+
+
+def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
+    """Value checks beyond types: counts, ranges, enumerations."""
+    if not cfg.objects:
+        raise ConfigError(f"{where}: 'objects' must list at least one object")
+    ids = [o.id for o in cfg.objects]
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"{where}: duplicate object id in 'objects': {ids}")
+    for i, o in enumerate(cfg.objects):
+        if o.id < 1:
+            raise ConfigError(f"{where}: 'objects[{i}].id' must be >= 1, got {o.id}")
+        if o.units not in (None, "mm", "m"):
+            raise ConfigError(f"{where}: 'objects[{i}].units' must be 'mm' or 'm', got {o.units!r}")
+    for key, n in (("train_render.count", cfg.train_render.count), ("train_fuse.count", cfg.train_fuse.count),
+                   ("test.count", cfg.test.count)):
+        if n < 0:
+            raise ConfigError(f"{where}: '{key}' must be >= 0, got {n}")
+    if cfg.camera.width <= 0 or cfg.camera.height <= 0:
+        raise ConfigError(f"{where}: 'camera.width' and 'camera.height' must be positive")
+    K = cfg.camera.K
+    if len(K) != 3 or any(len(r) != 3 for r in K):
+        raise ConfigError(f"{where}: 'camera.K' must be a 3x3 list of lists")
+    if cfg.keypoints.num_fps < 1:
+        raise ConfigError(f"{where}: 'keypoints.num_fps' must be >= 1")
+    if cfg.generate.workers < 1:
+        raise ConfigError(f"{where}: 'generate.workers' must be >= 1, got {cfg.generate.workers}")
+    if cfg.generate.shard_size < 1 or cfg.generate.scene_size < 1:
+        raise ConfigError(f"{where}: 'generate.shard_size' and 'generate.scene_size' must be >= 1")
+    if cfg.generate.scene_size % cfg.generate.shard_size:
+        raise ConfigError(f"{where}: 'generate.scene_size' must be a multiple of 'generate.shard_size'")
+    if cfg.generate.backend not in ("loky", "dask"):
+        raise ConfigError(f"{where}: 'generate.backend' must be 'loky' or 'dask', got {cfg.generate.backend!r}")
+    if cfg.poses.sampler not in ("sphere", "scene_gt"):
+        raise ConfigError(f"{where}: 'poses.sampler' must be 'sphere' or 'scene_gt', got {cfg.poses.sampler!r}")
+    if cfg.poses.sampler == "scene_gt" and not cfg.poses.scene_gt:
+        raise ConfigError(f"{where}: 'poses.scene_gt' is required when 'poses.sampler' is 'scene_gt'")
+    if cfg.train_fuse.on_low_visibility not in ("redraw", "drop"):
+        raise ConfigError(f"{where}: 'train_fuse.on_low_visibility' must be 'redraw' or 'drop'")
+
+
+def resolve_path(cfg: PipelineConfig, p: str | None) -> Path | None:
+    """A path from the pipeline, relative to the pipeline file's folder."""
+    if p is None:
+        return None
+    q = Path(p).expanduser()
+    return q if q.is_absolute() else Path(cfg.base_dir) / q
+
+
+def override(cfg, **flags):
+    """Apply CLI flags (dotted keys, None means not given); returns ``cfg`` (modified in place)."""
+    for dotted, value in flags.items():
+        if value is None:
+            continue
+        obj = cfg
+        parts = dotted.split(".")
+        for p in parts[:-1]:
+            obj = getattr(obj, p)
+        setattr(obj, parts[-1], value)
+    return cfg

@@ -1,0 +1,1 @@
+"""Networks: ResNet-18 backbone, PVNet, Innovation CNN."""
