@@ -114,6 +114,7 @@ class FuseConfig:
     count: int = 0                     # images in which each object appears
     source: str = "train_render"       # train_render, or a path to a BOP split (scene folders)
     source_objects: list = field(default_factory=list)  # restrict pool; empty: all
+    source_min_visib_fract: float = 0.98  # cut-outs only from (nearly) whole source instances
     distractors: int = 0
     min_visible_fraction: float = 0.25
     on_low_visibility: str = "redraw"  # redraw | drop
