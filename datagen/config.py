@@ -77,7 +77,7 @@ class MaterialConfig:
 
 @dataclass
 class RenderConfig:
-    platform: str = "egl"              # egl | osmesa (env DATAGEN_GL_PLATFORM overrides the default)
+    platform: Optional[str] = None     # egl | osmesa; unset: env DATAGEN_GL_PLATFORM, else egl
     msaa: bool = False
     edge_blend_px: float = 1.0         # gaussian sigma of the alpha edge when pasting on a background
     recreate_every: int = 0            # 0: never; OSMesa default 300 (see render.py)
@@ -299,6 +299,8 @@ def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
         raise ConfigError(f"{where}: 'generate.scene_size' must be a multiple of 'generate.shard_size'")
     if cfg.generate.backend not in ("loky", "dask"):
         raise ConfigError(f"{where}: 'generate.backend' must be 'loky' or 'dask', got {cfg.generate.backend!r}")
+    if cfg.render.platform not in (None, "egl", "osmesa"):
+        raise ConfigError(f"{where}: 'render.platform' must be 'egl' or 'osmesa', got {cfg.render.platform!r}")
     if cfg.poses.sampler not in ("sphere", "scene_gt"):
         raise ConfigError(f"{where}: 'poses.sampler' must be 'sphere' or 'scene_gt', got {cfg.poses.sampler!r}")
     if cfg.poses.sampler == "scene_gt" and not cfg.poses.scene_gt:

@@ -1,0 +1,110 @@
+"""Generation throughput at 640x480, all files written, against a bare render + JPEG loop.
+
+    python bench/generate_throughput.py [--pipeline pipelines/demo.yaml] [--images 600] [--workers 2]
+    python bench/generate_throughput.py --full      # the default per-object job: 10,000 rendered + 10,000 fused
+
+Prints rendered images/s of `datagen generate` (the library call behind it), the rate of a bare loop in the
+same run (render + JPEG encode only, same mesh, same worker count, through the same loky workers), their
+ratio, and fused images/s. --full also prints a table for 1 and 2 workers on a smaller job.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from datagen.config import load_pipeline  # noqa: E402
+from datagen.generate import generate  # noqa: E402
+
+
+def bare_chunk(cfg, obj_id: int, n: int, seed: int, threads: int) -> int:
+    """Render + JPEG encode ``n`` frames of one object at sampled poses (no background, no files)."""
+    os.environ["LP_NUM_THREADS"] = str(threads)
+    import cv2
+    import numpy as np
+    from datagen.context import get_context
+    from datagen import render
+    ctx = get_context(cfg)
+    rend = ctx.renderer
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        R, t = ctx.samplers[obj_id].sample(rng)
+        out = rend.render([(obj_id, R, t)], ctx.K, lighting=render.sample_lighting(rng, cfg.render.lighting, t))
+        cv2.imencode(".jpg", out.color, [cv2.IMWRITE_JPEG_QUALITY, cfg.generate.jpeg_quality])
+    return n
+
+
+def bare_loop(cfg, obj_id: int, n: int, workers: int) -> float:
+    import joblib
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    per = [n // workers + (i < n % workers) for i in range(workers)]
+    with joblib.parallel_config(backend="loky", n_jobs=workers):
+        joblib.Parallel()(joblib.delayed(bare_chunk)(cfg, obj_id, 8, 99 + i, threads) for i in range(workers))  # warm
+        t0 = time.perf_counter()
+        joblib.Parallel()(joblib.delayed(bare_chunk)(cfg, obj_id, k, i, threads) for i, k in enumerate(per))
+        return n / (time.perf_counter() - t0)
+
+
+def job(cfg, rendered: int, fused: int, workers: int, obj_id: int, out: Path) -> dict:
+    c = dataclasses.replace(cfg, train_render=dataclasses.replace(cfg.train_render, count=rendered),
+                            train_fuse=dataclasses.replace(cfg.train_fuse, count=fused),
+                            test=dataclasses.replace(cfg.test, count=0),
+                            generate=dataclasses.replace(cfg.generate, workers=workers))
+    if out.exists():
+        shutil.rmtree(out)
+    return generate(c, out=out, objects=[obj_id] if fused == 0 else None, progress=False)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--pipeline", default=str(ROOT / "pipelines" / "demo.yaml"))
+    ap.add_argument("--images", type=int, default=600, help="rendered images per measured run")
+    ap.add_argument("--fused", type=int, default=600, help="fused images per measured run")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--full", action="store_true")
+    args = ap.parse_args()
+    cfg = load_pipeline(args.pipeline)
+    obj = cfg.objects[0].id
+    tmp = Path(tempfile.mkdtemp(prefix="bench_gen_"))
+    try:
+        print(f"pipeline {args.pipeline}, {cfg.camera.width}x{cfg.camera.height}, object {obj}, "
+              f"{args.workers} workers, {os.cpu_count()} cores")
+        job(cfg, 40, 0, args.workers, obj, tmp / "warm")          # warm caches and the loky pool
+        s = job(cfg, args.images, 0, args.workers, obj, tmp / "render")
+        gen_rate = args.images / s["phase_seconds"]["render"]
+        bare = bare_loop(cfg, obj, args.images, args.workers)
+        print(f"datagen generate, rendered split: {gen_rate:.1f} images/s (all files written; "
+              f"{s['seconds']:.1f} s wall for {args.images} images incl. start-up)")
+        print(f"bare loop (render + JPEG encode): {bare:.1f} images/s")
+        print(f"ratio generate / bare: {gen_rate / bare:.2f}")
+        f = job(cfg, max(40, args.fused // 4), args.fused, args.workers, obj, tmp / "fuse")
+        print(f"datagen generate, fused split: {args.fused / f['phase_seconds']['fuse']:.1f} images/s "
+              f"({len(cfg.objects)} objects per image, all files written)")
+        if args.full:
+            rows = []
+            for w in (1, 2):
+                r = job(cfg, 400, 400, w, obj, tmp / f"w{w}")
+                rows.append((w, 400 / r["phase_seconds"]["render"], 400 / r["phase_seconds"]["fuse"]))
+            print("| workers | rendered images/s | fused images/s |\n|---|---|---|")
+            for w, a, b in rows:
+                print(f"| {w} | {a:.1f} | {b:.1f} |")
+            t0 = time.perf_counter()
+            full_cfg = dataclasses.replace(cfg, objects=[cfg.objects[0]])
+            r = job(full_cfg, 10000, 10000, args.workers, obj, tmp / "full")
+            print(f"full per-object job (10,000 rendered + 10,000 fused, object {obj}): "
+                  f"{time.perf_counter() - t0:.0f} s wall ({r['phase_seconds']})")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

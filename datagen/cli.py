@@ -1,0 +1,182 @@
+"""The ``datagen`` command: keypoints, generate, inspect, export-pvnet.
+
+The library never parses argv; this module maps flags onto the typed config and reports errors as one
+line on stderr with a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+__all__ = ["main", "build_parser", "setup_logging", "run_cli"]
+
+log = logging.getLogger("datagen")
+
+
+def setup_logging(verbose: int = 0) -> None:
+    level = logging.DEBUG if verbose > 1 else logging.INFO if verbose >= 0 else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    for noisy in ("trimesh", "distributed", "PIL", "matplotlib"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def _expected_errors() -> tuple:
+    from .bop import BopError
+    from .config import ConfigError
+    from .generate import GenerationError
+    errs = [ConfigError, BopError, GenerationError, FileNotFoundError]
+    for mod, name in (("mesh", "MeshError"), ("backgrounds", "BackgroundError"), ("render", "RendererError"),
+                      ("cluster", "ClusterError"), ("poses", "PoseError"), ("compose", "ComposeError"),
+                      ("export", "ExportError"), ("inspection", "InspectError")):
+        try:
+            m = __import__(f"datagen.{mod}", fromlist=[name])
+            if hasattr(m, name):
+                errs.append(getattr(m, name))
+        except ImportError:
+            pass
+    return tuple(errs)
+
+
+def run_cli(prog: str, fn, args, extra_errors: tuple = ()) -> int:
+    """Run ``fn(args)``; expected errors (datagen's and ``extra_errors``) become one line on stderr and
+    exit code 2."""
+    try:
+        rc = fn(args)
+        return int(rc or 0)
+    except _expected_errors() + tuple(extra_errors) as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"{prog}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+
+
+# -------------------------------------------------------------------------------------------- commands
+
+
+def cmd_keypoints(args) -> int:
+    from . import keypoints, mesh
+    m = mesh.load_mesh(args.mesh, units=args.units, texture=None)
+    kp = keypoints.keypoints_json(m.vertices, args.num_fps, not args.no_center)
+    if args.out:
+        from .bop import write_json_atomic
+        write_json_atomic(args.out, kp)
+    if args.json or not args.out:
+        if args.json:
+            print(json.dumps(kp))
+        else:
+            for i, p in enumerate(kp["fps"]):
+                print(f"fps {i}: {p[0]:.4f} {p[1]:.4f} {p[2]:.4f} mm")
+            if kp["center"] is not None:
+                c = kp["center"]
+                print(f"center: {c[0]:.4f} {c[1]:.4f} {c[2]:.4f} mm")
+    return 0
+
+
+def load_config_with_flags(args):
+    from .config import load_pipeline, override, validate
+    cfg = load_pipeline(args.pipeline)
+    override(cfg, **{"output": getattr(args, "out", None), "seed": getattr(args, "seed", None),
+                     "train_render.count": getattr(args, "rendered", None),
+                     "train_fuse.count": getattr(args, "fused", None), "test.count": getattr(args, "test", None),
+                     "generate.workers": getattr(args, "workers", None),
+                     "generate.backend": getattr(args, "backend", None),
+                     "generate.scheduler": getattr(args, "scheduler", None),
+                     "render.platform": getattr(args, "platform", None)})
+    validate(cfg, f"{args.pipeline} (with command-line flags)")
+    return cfg
+
+
+def cmd_generate(args) -> int:
+    from .generate import generate
+    cfg = load_config_with_flags(args)
+    summary = generate(cfg, out=cfg.output, objects=args.objects, resume=args.resume, overwrite=args.overwrite,
+                       progress=not args.quiet)
+    print(json.dumps(summary))
+    return 0
+
+
+def cmd_inspect(args) -> int:
+    from .inspection import inspect_dataset
+    report = inspect_dataset(args.dir, sheet=args.sheet, samples=args.samples)
+    print(json.dumps(report, indent=1))
+    return 0
+
+
+def cmd_export_pvnet(args) -> int:
+    from .export import export_pvnet
+    n = export_pvnet(args.dir, args.object, args.out, splits=args.splits)
+    print(json.dumps({"exported": n, "out": str(args.out)}))
+    return 0
+
+
+def _count(s: str) -> int:
+    try:
+        n = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {s!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {n}")
+    return n
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="datagen", description="Headless synthetic training data for 6D pose "
+                                "estimation, in the BOP format.")
+    p.add_argument("-v", "--verbose", action="count", default=0)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, warnings only")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    k = sub.add_parser("keypoints", help="FPS keypoints of a mesh (mm)")
+    k.add_argument("mesh")
+    k.add_argument("--num-fps", type=int, default=8)
+    k.add_argument("--no-center", action="store_true", help="do not append the bounding-box centre")
+    k.add_argument("--units", choices=["mm", "m"], default=None, help="mesh units (default: guessed, with a warning)")
+    k.add_argument("--json", action="store_true", help="print JSON")
+    k.add_argument("--out", type=Path, default=None, help="write the JSON to this file")
+    k.set_defaults(fn=cmd_keypoints)
+
+    g = sub.add_parser("generate", help="generate the dataset of a pipeline")
+    g.add_argument("pipeline")
+    g.add_argument("--out", default=None, help="output folder (default: the pipeline's 'output')")
+    g.add_argument("--objects", type=int, nargs="+", default=None, help="object ids to generate")
+    g.add_argument("--rendered", type=_count, default=None, help="rendered images per object")
+    g.add_argument("--fused", type=_count, default=None, help="fused images (each object appears in each)")
+    g.add_argument("--test", type=_count, default=None, help="test images")
+    g.add_argument("--workers", type=int, default=None)
+    g.add_argument("--backend", choices=["loky", "dask"], default=None)
+    g.add_argument("--scheduler", default=None, help="dask scheduler address (default: a LocalCluster)")
+    g.add_argument("--platform", choices=["egl", "osmesa"], default=None, help="OpenGL platform")
+    g.add_argument("--seed", type=int, default=None)
+    g.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    g.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    g.set_defaults(fn=cmd_generate)
+
+    i = sub.add_parser("inspect", help="dataset summary and a contact sheet PNG")
+    i.add_argument("dir")
+    i.add_argument("--sheet", default=None, help="contact sheet path (default: DIR/inspect.png)")
+    i.add_argument("--samples", type=int, default=16)
+    i.set_defaults(fn=cmd_inspect)
+
+    e = sub.add_parser("export-pvnet", help="export one object to clean-pvnet's custom format")
+    e.add_argument("dir")
+    e.add_argument("--object", type=int, required=True)
+    e.add_argument("--out", type=Path, required=True)
+    e.add_argument("--splits", nargs="+", default=["train_render", "train_fuse"])
+    e.set_defaults(fn=cmd_export_pvnet)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(-1 if args.quiet else args.verbose)
+    return run_cli("datagen", args.fn, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,126 @@
+"""Per-process generation context: meshes, keypoints, pose samplers, backgrounds and the renderer.
+
+Built once per worker process and per dataset config (cached by the config's digest), so that one renderer
+per worker is reused across all the shards it runs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import backgrounds as bgmod
+from . import keypoints as kpmod
+from . import mesh as meshmod
+from . import poses as posemod
+from .config import PipelineConfig, resolve_path, to_dict
+
+log = logging.getLogger(__name__)
+
+__all__ = ["GenContext", "get_context", "config_digest", "load_objects"]
+
+_CONTEXTS: dict[str, "GenContext"] = {}
+
+
+def config_digest(cfg: PipelineConfig) -> str:
+    """Digest of everything that determines the generated content (not workers or backend)."""
+    d = to_dict(cfg)
+    d.pop("generate", None)
+    d.pop("output", None)
+    d.pop("pvnet", None)
+    d.pop("innov", None)
+    d.pop("evaluate", None)
+    d["base_dir"] = cfg.base_dir
+    return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def load_objects(cfg: PipelineConfig) -> dict[int, meshmod.Mesh]:
+    """{obj_id: Mesh} for every object of the pipeline (paths relative to the pipeline file)."""
+    return {o.id: meshmod.load_mesh(resolve_path(cfg, o.mesh), units=o.units,
+                                    texture=str(resolve_path(cfg, o.texture)) if o.texture else None)
+            for o in cfg.objects}
+
+
+def _hull_points(vertices: np.ndarray) -> np.ndarray:
+    try:
+        from scipy.spatial import ConvexHull
+        return vertices[ConvexHull(vertices).vertices]
+    except Exception:  # degenerate (flat) meshes: use all vertices
+        return vertices
+
+
+def background_sources(cfg: PipelineConfig) -> tuple:
+    """(training source, test source). Without ``backgrounds.test_source``, a photo folder is split: every
+    10th file (sorted order) is kept for the test split only; procedural backgrounds are kept apart by the
+    seeds (the split is part of every image's seed)."""
+    W, H = cfg.camera.width, cfg.camera.height
+    train_bg = bgmod.background_source(cfg.backgrounds.source, W, H, base_dir=cfg.base_dir)
+    if cfg.backgrounds.test_source:
+        return train_bg, bgmod.background_source(cfg.backgrounds.test_source, W, H, base_dir=cfg.base_dir)
+    if not isinstance(train_bg, bgmod.FolderBackgrounds):
+        return train_bg, train_bg
+    files = list(train_bg.files)
+    if len(files) < 10:
+        log.warning("%s: fewer than 10 photos, so the test split shares the training backgrounds; set "
+                    "backgrounds.test_source to keep them apart", train_bg.folder)
+        return train_bg, train_bg
+    test_bg = bgmod.background_source(cfg.backgrounds.source, W, H, base_dir=cfg.base_dir)
+    train_bg.files = [f for i, f in enumerate(files) if i % 10 != 9]
+    test_bg.files = [f for i, f in enumerate(files) if i % 10 == 9]
+    return train_bg, test_bg
+
+
+@dataclass
+class GenContext:
+    cfg: PipelineConfig
+    K: np.ndarray                                  # (3, 3) px
+    meshes: dict                                   # {obj_id: Mesh}
+    kpts_3d: dict                                  # {obj_id: (K, 3) mm}
+    hull: dict                                     # {obj_id: (M, 3) mm} convex-hull vertices (for bbox_obj)
+    samplers: dict                                 # {obj_id: pose sampler}
+    backgrounds: object                            # training background source
+    test_backgrounds: object                       # background source of the test split
+    cache: dict = field(default_factory=dict)      # per-process caches of later stages (e.g. fusion pool)
+    _renderer: object = field(default=None, repr=False)
+
+    @property
+    def renderer(self):
+        """The process-wide renderer (one per process), with this dataset's objects added."""
+        from . import render
+        r = self.cfg.render
+        rend = render.get_renderer(self.cfg.camera.width, self.cfg.camera.height, platform=r.platform,
+                                   msaa=r.msaa, recreate_every=r.recreate_every or None)
+        if rend is not self._renderer:
+            for oid, m in self.meshes.items():
+                rend.add_object(oid, m.render)
+            self._renderer = rend
+        return rend
+
+
+def build_context(cfg: PipelineConfig) -> GenContext:
+    K = np.asarray(cfg.camera.K, np.float64)
+    W, H = cfg.camera.width, cfg.camera.height
+    meshes = load_objects(cfg)
+    kp = {oid: kpmod.object_keypoints(m.vertices, cfg.keypoints.num_fps, cfg.keypoints.include_center)
+          for oid, m in meshes.items()}
+    samplers = {oid: posemod.pose_sampler_from_config(cfg.poses, cfg.base_dir, K, W, H, m.vertices, oid)
+                for oid, m in meshes.items()}
+    train_bg, test_bg = background_sources(cfg)
+    return GenContext(cfg=cfg, K=K, meshes=meshes, kpts_3d=kp,
+                      hull={oid: _hull_points(m.vertices) for oid, m in meshes.items()},
+                      samplers=samplers, backgrounds=train_bg, test_backgrounds=test_bg)
+
+
+def get_context(cfg: PipelineConfig) -> GenContext:
+    """The cached context of this process for ``cfg`` (built on first call)."""
+    key = config_digest(cfg)
+    ctx = _CONTEXTS.get(key)
+    if ctx is None:
+        ctx = build_context(cfg)
+        _CONTEXTS.clear()
+        _CONTEXTS[key] = ctx
+    return ctx

@@ -1,0 +1,97 @@
+"""Frames made by rendering: the rendered split (one object over a background) and the test split
+(several objects rendered together at fresh poses, so occlusion comes from the renderer).
+
+Each function takes the process context, a ``numpy.random.Generator`` seeded from (seed, object, split,
+index) alone, and returns a :class:`datagen.writer.Frame`.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from . import render
+from .context import GenContext
+from .writer import Frame, Instance, project_points
+
+__all__ = ["rendered_frame", "test_frame", "blend_over", "bbox_obj"]
+
+
+def blend_over(fg: np.ndarray, mask: np.ndarray, bg: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Composite ``fg`` (H, W, 3) uint8 over ``bg`` where ``mask`` (H, W) bool is set; with sigma_px > 0 the
+    mask edge is softened inward (alpha = gaussian-blurred mask, kept zero outside the mask), so no
+    renderer background leaks in."""
+    out = bg.copy()
+    ys, xs = np.nonzero(mask)
+    if ys.size == 0:
+        return out
+    if sigma_px <= 0:
+        out[mask] = fg[mask]
+        return out
+    r = int(np.ceil(3 * sigma_px)) + 1
+    H, W = mask.shape
+    y0, y1 = max(ys.min() - r, 0), min(ys.max() + r + 1, H)
+    x0, x1 = max(xs.min() - r, 0), min(xs.max() + r + 1, W)
+    m = mask[y0:y1, x0:x1].astype(np.float32)
+    a = cv2.GaussianBlur(m, (0, 0), sigma_px) * m
+    a = np.clip(2.0 * a, 0.0, 1.0)[..., None]         # interior stays 1; only the rim mixes
+    f = fg[y0:y1, x0:x1].astype(np.float32)
+    b = bg[y0:y1, x0:x1].astype(np.float32)
+    out[y0:y1, x0:x1] = np.clip(a * f + (1 - a) * b + 0.5, 0, 255).astype(np.uint8)
+    return out
+
+
+def bbox_obj(hull_pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> list:
+    """[x, y, w, h] of the whole projected object (integer pixel bounds, may leave the image)."""
+    uv = project_points(hull_pts, R, t, K)
+    x0, y0 = np.floor(uv.min(0) + 0.5).astype(int)
+    x1, y1 = np.floor(uv.max(0) + 0.5).astype(int)
+    return [int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)]
+
+
+def _render_instances(ctx: GenContext, rng: np.random.Generator, poses: list) -> render.RenderOutput:
+    cfg = ctx.cfg.render
+    lighting = render.sample_lighting(rng, cfg.lighting, poses[0][2])
+    materials = [render.sample_material(rng, cfg.material) for _ in poses]
+    return ctx.renderer.render(poses, ctx.K, lighting=lighting, materials=materials)
+
+
+def _instances(ctx: GenContext, poses: list, out: render.RenderOutput) -> list:
+    insts = []
+    for j, (oid, R, t) in enumerate(poses):
+        insts.append(Instance(obj_id=oid, R_m2c=R, t_m2c=t, mask=out.masks[j], mask_visib=out.masks_visib[j],
+                              kpts_2d=project_points(ctx.kpts_3d[oid], R, t, ctx.K),
+                              bbox_obj=bbox_obj(ctx.hull[oid], R, t, ctx.K)))
+    return insts
+
+
+def rendered_frame(ctx: GenContext, rng: np.random.Generator, obj_id: int) -> Frame:
+    """One object at a sampled pose, randomly lit, over a random training background."""
+    R, t = ctx.samplers[obj_id].sample(rng)
+    poses = [(obj_id, R, t)]
+    out = _render_instances(ctx, rng, poses)
+    bg = ctx.backgrounds.sample(rng)
+    rgb = blend_over(out.color, out.masks[0], bg, ctx.cfg.render.edge_blend_px)
+    return Frame(rgb=rgb, K=ctx.K.copy(), instances=_instances(ctx, poses, out), depth=out.depth)
+
+
+def _radius(ctx: GenContext, oid: int) -> float:
+    return float(np.linalg.norm(ctx.hull[oid], axis=1).max())
+
+
+def test_frame(ctx: GenContext, rng: np.random.Generator, obj_id: int | None = None, max_tries: int = 50) -> Frame:
+    """Every object of the set once, each at a fresh pose, rendered together (true occlusion) over a
+    test background. Poses whose bounding spheres intersect are redrawn, so objects never interpenetrate."""
+    oids = sorted(ctx.meshes)
+    poses = []
+    for oid in oids:
+        for _ in range(max_tries):
+            R, t = ctx.samplers[oid].sample(rng)
+            if all(np.linalg.norm(t - t2) > _radius(ctx, oid) + _radius(ctx, o2) for o2, _, t2 in poses):
+                break
+        poses.append((oid, R, t))
+    out = _render_instances(ctx, rng, poses)
+    bg = ctx.test_backgrounds.sample(rng)
+    union = out.masks.any(axis=0)
+    rgb = blend_over(out.color, union, bg, ctx.cfg.render.edge_blend_px)
+    return Frame(rgb=rgb, K=ctx.K.copy(), instances=_instances(ctx, poses, out), depth=out.depth)

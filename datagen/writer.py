@@ -1,0 +1,108 @@
+"""Writing one generated image and its per-instance ground truth into a BOP scene folder.
+
+A generator (rendered, fused, test) produces a :class:`Frame`; :func:`write_frame` encodes its files and
+returns the JSON entries; :func:`write_scene_json` writes a scene's (or shard's) JSON files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import bop
+
+__all__ = ["Instance", "Frame", "write_frame", "write_scene_json", "gt_info_entry", "project_points",
+           "SCENE_JSON"]
+
+SCENE_JSON = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_kpts.json")
+_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+
+
+@dataclass
+class Instance:
+    """One annotated instance. Masks (H, W) bool; R_m2c (3, 3); t_m2c (3,) mm; kpts_2d (K, 2) px."""
+    obj_id: int
+    R_m2c: np.ndarray
+    t_m2c: np.ndarray
+    mask: np.ndarray
+    mask_visib: np.ndarray
+    kpts_2d: np.ndarray
+    bbox_obj: list                     # [x, y, w, h] of the whole projected object (may leave the image)
+
+
+@dataclass
+class Frame:
+    """One image: rgb (H, W, 3) uint8 RGB, depth (H, W) float32 mm (0: none) or None, K (3, 3)."""
+    rgb: np.ndarray
+    K: np.ndarray
+    instances: list = field(default_factory=list)
+    depth: np.ndarray | None = None
+
+
+def project_points(pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pinhole projection (no distortion), as cv2.projectPoints. pts (N, 3) mm -> (N, 2) px."""
+    cam = pts @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
+    uvw = cam @ np.asarray(K, np.float64).T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+def _bbox(mask: np.ndarray) -> list:
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        return [-1, -1, -1, -1]
+    x0, y0 = int(xs.min()), int(ys.min())
+    return [x0, y0, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1]
+
+
+def gt_info_entry(inst: Instance, depth: np.ndarray | None) -> dict:
+    """BOP scene_gt_info entry: bbox_obj, bbox_visib, px_count_all, px_count_valid, px_count_visib,
+    visib_fract. Counts are over the image (a truncated object counts only its pixels inside it)."""
+    n_all = int(inst.mask.sum())
+    n_vis = int(inst.mask_visib.sum())
+    n_valid = int((inst.mask & (depth > 0)).sum()) if depth is not None else n_all
+    return {"bbox_obj": [int(v) for v in inst.bbox_obj], "bbox_visib": _bbox(inst.mask_visib),
+            "px_count_all": n_all, "px_count_valid": n_valid, "px_count_visib": n_vis,
+            "visib_fract": float(n_vis / n_all) if n_all else 0.0}
+
+
+def write_frame(scene: Path, im_id: int, frame: Frame, jpeg_quality: int = 95) -> dict:
+    """Write rgb/, depth/, mask/, mask_visib/ files of one image; return its JSON entries
+    {"gt": [...], "camera": {...}, "info": [...], "kpts": [...]}. Depth is stored as uint16 with
+    depth_scale 0.1 mm (1 mm when the depth exceeds 6.5 m)."""
+    scene = Path(scene)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    if not ok:
+        raise RuntimeError(f"JPEG encoding failed for image {im_id} of {scene}")
+    bop.rgb_path(scene, im_id).write_bytes(buf.tobytes())
+    depth_scale = 1.0
+    if frame.depth is not None:
+        depth_scale = 0.1 if float(frame.depth.max(initial=0.0)) < 6553.0 else 1.0
+        d = np.round(frame.depth / depth_scale)
+        cv2.imwrite(str(bop.depth_path(scene, im_id)), np.clip(d, 0, 65535).astype(np.uint16), _PNG_FAST)
+    gts, infos, kpts = [], [], []
+    for j, inst in enumerate(frame.instances):
+        cv2.imwrite(str(bop.mask_path(scene, im_id, j)), inst.mask.astype(np.uint8) * 255, _PNG_FAST)
+        cv2.imwrite(str(bop.mask_visib_path(scene, im_id, j)), inst.mask_visib.astype(np.uint8) * 255, _PNG_FAST)
+        gts.append(bop.gt_entry(inst.R_m2c, inst.t_m2c, inst.obj_id))
+        infos.append(gt_info_entry(inst, frame.depth))
+        kpts.append({"obj_id": int(inst.obj_id),
+                     "kpts_2d": [[float(x), float(y)] for x, y in np.asarray(inst.kpts_2d, np.float64)]})
+    return {"gt": gts, "camera": bop.camera_entry(frame.K, depth_scale), "info": infos, "kpts": kpts}
+
+
+def make_scene_dirs(scene: Path) -> None:
+    for sub in ("rgb", "depth", "mask", "mask_visib"):
+        (Path(scene) / sub).mkdir(parents=True, exist_ok=True)
+
+
+def write_scene_json(scene: Path, entries: dict[int, dict]) -> None:
+    """Write the four scene JSON files from {im_id: write_frame(...) result}."""
+    scene = Path(scene)
+    parts = {"scene_gt.json": "gt", "scene_camera.json": "camera", "scene_gt_info.json": "info",
+             "scene_kpts.json": "kpts"}
+    for name, key in parts.items():
+        (scene / name).write_text(bop.dump_json({i: e[key] for i, e in entries.items()}))

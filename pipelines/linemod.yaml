@@ -1,0 +1,53 @@
+# The full run: the 13 LINEMOD objects from a BOP `lm/models` folder, a folder of background photos
+# (SUN397, VOC or COCO work as they are), 10,000 rendered + 10,000 fused images per object, 640x480.
+# Edit the two paths (relative to this file, or absolute), then:
+#   datagen generate pipelines/linemod.yaml --workers 8          # add --backend dask --scheduler HOST:8786 on a cluster
+#   innovcnn run pipelines/linemod.yaml                           # generate, train PVNet + Innovation CNN, evaluate (GPU)
+seed: 0
+output: ../out/linemod
+camera:
+  width: 640
+  height: 480
+  K: [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]
+objects:
+  - {id: 1, name: ape, mesh: ../data/lm/models/obj_000001.ply, units: mm}
+  - {id: 2, name: benchvise, mesh: ../data/lm/models/obj_000002.ply, units: mm}
+  - {id: 4, name: camera, mesh: ../data/lm/models/obj_000004.ply, units: mm}
+  - {id: 5, name: can, mesh: ../data/lm/models/obj_000005.ply, units: mm}
+  - {id: 6, name: cat, mesh: ../data/lm/models/obj_000006.ply, units: mm}
+  - {id: 8, name: driller, mesh: ../data/lm/models/obj_000008.ply, units: mm}
+  - {id: 9, name: duck, mesh: ../data/lm/models/obj_000009.ply, units: mm}
+  - id: 10
+    name: eggbox
+    mesh: ../data/lm/models/obj_000010.ply
+    units: mm
+    symmetries_discrete: [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]
+  - id: 11
+    name: glue
+    mesh: ../data/lm/models/obj_000011.ply
+    units: mm
+    symmetries_discrete: [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]
+  - {id: 12, name: holepuncher, mesh: ../data/lm/models/obj_000012.ply, units: mm}
+  - {id: 13, name: iron, mesh: ../data/lm/models/obj_000013.ply, units: mm}
+  - {id: 14, name: lamp, mesh: ../data/lm/models/obj_000014.ply, units: mm}
+  - {id: 15, name: phone, mesh: ../data/lm/models/obj_000015.ply, units: mm}
+keypoints: {num_fps: 8, include_center: true}
+render:
+  msaa: false          # platform: egl (default) or osmesa; or set DATAGEN_GL_PLATFORM
+poses:
+  sampler: sphere
+  elevation_deg: [-30.0, 90.0]
+  inplane_deg: [-180.0, 180.0]
+  distance_mm: [500.0, 1200.0]
+  center_window: [0.15, 0.15, 0.85, 0.85]
+  min_visible_fraction: 0.7
+backgrounds:
+  source: ../data/backgrounds/SUN397
+train_render: {count: 10000}
+train_fuse: {count: 10000}
+test: {count: 1000}
+generate:
+  workers: 8
+  backend: loky
+  scene_size: 1000
+  shard_size: 250

@@ -1,0 +1,30 @@
+"""Small pipelines over the shipped demo objects, for generation tests."""
+from pathlib import Path
+
+import yaml
+
+from datagen.config import load_pipeline
+
+ROOT = Path(__file__).resolve().parents[1]
+OBJECTS = [
+    {"id": 1, "name": "gourd", "mesh": str(ROOT / "assets/objects/demo_01_gourd.obj"), "units": "mm"},
+    {"id": 2, "name": "horn", "mesh": str(ROOT / "assets/objects/demo_02_horn.obj"), "units": "mm"},
+    {"id": 3, "name": "tuber", "mesh": str(ROOT / "assets/objects/demo_03_tuber.obj"), "units": "mm"},
+]
+
+
+def small_pipeline(tmp_path: Path, rendered: int = 6, fused: int = 0, test: int = 2, objects=None,
+                   name: str = "p.yaml", **sections) -> Path:
+    """Write a pipeline YAML into ``tmp_path`` and return its path."""
+    data = {"seed": 5, "output": str(tmp_path / "out"), "objects": objects or OBJECTS[:2],
+            "train_render": {"count": rendered}, "train_fuse": {"count": fused}, "test": {"count": test},
+            "generate": {"workers": 1, "scene_size": 4, "shard_size": 2}}
+    for k, v in sections.items():
+        data[k] = {**data.get(k, {}), **v} if isinstance(v, dict) else v
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+def small_config(tmp_path: Path, **kw):
+    return load_pipeline(small_pipeline(tmp_path, **kw))
