@@ -94,10 +94,11 @@ class GenContext:
         r = self.cfg.render
         rend = render.get_renderer(self.cfg.camera.width, self.cfg.camera.height, platform=r.platform,
                                    msaa=r.msaa, recreate_every=r.recreate_every or None)
-        if rend is not self._renderer:
-            for oid, m in self.meshes.items():
+        if rend is not self._renderer or getattr(rend, "_datagen_owner", None) is not self:
+            for oid, m in self.meshes.items():       # (re)bind: another context may have replaced these ids
                 rend.add_object(oid, m.render)
             self._renderer = rend
+            rend._datagen_owner = self
         return rend
 
 
