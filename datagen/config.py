@@ -155,6 +155,7 @@ class PipelineConfig:
     pvnet: dict = field(default_factory=dict)
     innov: dict = field(default_factory=dict)
     evaluate: dict = field(default_factory=dict)
+    ablation: dict = field(default_factory=dict)   # variant name -> overrides of the innov section
     base_dir: str = "."                # folder of the pipeline file (not a YAML key)
 
 

@@ -34,6 +34,7 @@ def config_digest(cfg: PipelineConfig) -> str:
     d.pop("pvnet", None)
     d.pop("innov", None)
     d.pop("evaluate", None)
+    d.pop("ablation", None)
     d["base_dir"] = cfg.base_dir
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 

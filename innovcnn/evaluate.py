@@ -1,0 +1,249 @@
+"""Evaluation over a test split: PVNet inference with its predicted mask, voting, PnP, metrics; and, with an
+Innovation CNN, the refinement of Algorithm 1 with per-iteration SD and ADD(-S) against rho = alpha * t.
+
+Nothing of the ground truth reaches inference: the mask is PVNet's prediction; the true pose and keypoints
+are used only to score. SD is measured over the predicted mask against the true field of the true
+keypoints (which is defined at every pixel), so it needs no true mask either.
+
+Per image the result is a dict: ``ok`` (pose found), ``reason`` (why not), ``add`` (mm, ADD or ADD-S as
+the object's symmetry says), ``proj`` (px, at the source resolution), ``add_ok``, ``proj_ok``, ``sd``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from datagen import bop
+
+from . import metrics as M
+from .config import EvaluateConfig
+from .data import PoseDataset
+from .fields import normalize_field, vector_field_torch
+from .pnp import PnPError, solve_pnp
+from .refine import network_innovation, refine
+from .train import load_checkpoint, model_from_checkpoint, resolve_device
+from .voting import ransac_voting, voting_failures
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ObjectModel", "load_object_model", "pose_from_field", "score_pose", "evaluate_object",
+           "EvaluationError"]
+
+
+class EvaluationError(ValueError):
+    """Evaluation cannot start (no data, no checkpoint, units that disagree); one line."""
+
+
+@dataclass
+class ObjectModel:
+    """What scoring needs of an object: points (N, 3) mm, keypoints (K, 3) mm, diameter mm, symmetry."""
+    obj_id: int
+    pts: np.ndarray
+    kpts_3d: np.ndarray
+    diameter: float
+    symmetric: bool
+    info: dict = field(default_factory=dict)
+
+
+def load_object_model(root: str | Path, obj_id: int, max_points: int = 3000) -> ObjectModel:
+    """Read ``models/obj_XXXXXX.ply``, ``models_info.json`` and ``keypoints.json`` of a dataset."""
+    from datagen.mesh import load_mesh
+    root = Path(root)
+    info_all = bop.load_models_info(root / "models" / "models_info.json")
+    if obj_id not in info_all:
+        raise EvaluationError(f"{root / 'models' / 'models_info.json'}: no object {obj_id} "
+                              f"(objects: {sorted(info_all)})")
+    info = info_all[obj_id]
+    mesh = load_mesh(root / "models" / f"obj_{obj_id:06d}.ply", units="mm")
+    pts = mesh.vertices
+    if len(pts) > max_points:                       # evenly spaced subset, deterministic
+        pts = pts[np.linspace(0, len(pts) - 1, max_points).round().astype(int)]
+    kp = bop.load_keypoints(root / "keypoints.json")
+    if obj_id not in kp:
+        raise EvaluationError(f"{root / 'keypoints.json'}: no keypoints for object {obj_id}")
+    return ObjectModel(obj_id=obj_id, pts=pts, kpts_3d=kp[obj_id], diameter=float(info["diameter"]),
+                       symmetric=M.is_symmetric(info), info=info)
+
+
+def pose_from_field(mask: torch.Tensor, X: torch.Tensor, kpts_3d: np.ndarray, K_list: list, ev: EvaluateConfig,
+                    generator: torch.Generator | None = None) -> list[dict]:
+    """Voting then PnP for a batch. mask (B, H, W), X (B, 2K, H, W), K_list B x (3, 3) at the field's
+    resolution. Returns B dicts {"R", "t", "kpts_2d", "reason"} (R, t None on failure)."""
+    reasons = voting_failures(mask, X)
+    kpts, cov = ransac_voting(mask, X, num_hyp=ev.ransac_hyp, max_rounds=ev.ransac_rounds,
+                              inlier_thresh=ev.inlier_thresh, generator=generator)
+    kpts, cov = kpts.detach().cpu().double().numpy(), cov.detach().cpu().double().numpy()
+    out = []
+    for b in range(mask.shape[0]):
+        res = {"R": None, "t": None, "kpts_2d": kpts[b], "reason": reasons[b]}
+        if reasons[b] is None:
+            ok = np.isfinite(kpts[b]).all(1) & np.isfinite(cov[b]).all((1, 2))
+            try:
+                R, t = solve_pnp(kpts_3d[ok], kpts[b][ok], K_list[b],
+                                 cov=cov[b][ok] if ev.pnp == "uncertainty" else None,
+                                 method=ev.pnp)
+                res["R"], res["t"] = R, t
+            except PnPError as exc:
+                res["reason"] = f"pnp: {exc}"
+        out.append(res)
+    return out
+
+
+def score_pose(R_est, t_est, R_gt, t_gt, K_src, obj: ObjectModel) -> dict:
+    """ADD(-S) in mm and 2D projection in px (at the source camera K_src) with their thresholds."""
+    if R_est is None:
+        return {"add": None, "proj": None, "add_ok": False, "proj_ok": False}
+    err = (M.adds if obj.symmetric else M.add)(R_est, t_est, R_gt, t_gt, obj.pts)
+    pj = M.proj(R_est, t_est, R_gt, t_gt, K_src, obj.pts)
+    return {"add": float(err), "proj": float(pj), "add_ok": bool(M.add_correct(err, obj.diameter)),
+            "proj_ok": bool(M.proj_correct(pj))}
+
+
+def _sd(X: torch.Tensor, mask: torch.Tensor, kpts_gt: torch.Tensor) -> np.ndarray:
+    """State distance over ``mask`` (the predicted mask) against the true field of the true keypoints."""
+    X_gt = vector_field_torch(mask, kpts_gt.to(X.dtype))
+    return np.asarray([float(M.state_distance(X[b], X_gt[b], mask[b])) if bool(mask[b].any()) else float("nan")
+                       for b in range(X.shape[0])])
+
+
+def target_indices(ds: PoseDataset, obj_id: int, targets_file: str | None) -> list[int]:
+    """Sample indices to score: all, or those a BOP ``test_targets_bop19.json`` lists for ``obj_id``
+    (entries {"scene_id", "im_id", "obj_id", "inst_count"})."""
+    if not targets_file:
+        return list(range(len(ds)))
+    import json
+    path = Path(targets_file)
+    try:
+        entries = json.loads(path.read_text())
+        keep = {(int(e["scene_id"]), int(e["im_id"])) for e in entries if int(e["obj_id"]) == obj_id}
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise EvaluationError(f"{path}: not a readable BOP test targets file ({exc})") from None
+    out = []
+    for i in range(len(ds)):
+        w = ds.info(i)
+        if (w["scene_id"], w["im_id"]) in keep:
+            out.append(i)
+    return out
+
+
+def _source_K(sample_K: torch.Tensor, affine: torch.Tensor) -> np.ndarray:
+    """Camera of the source image: K_out = A @ K_src, so K_src = A^-1 @ K_out."""
+    A = np.eye(3)
+    A[:2] = affine.cpu().double().numpy()
+    return np.linalg.solve(A, sample_K.cpu().double().numpy())
+
+
+@torch.no_grad()
+def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: EvaluateConfig,
+                    innov_ckpt: str | Path | None = None, device: str | None = None,
+                    overlay_dir: str | Path | None = None, mask_override=None, progress: bool = True) -> dict:
+    """Evaluate PVNet (and PVNet + Innovation) on object ``obj_id`` of ``ev.split``.
+
+    ``mask_override`` (tests only): a callable (sample) -> mask that replaces the *true* mask of a sample;
+    results must not change with it, since inference never reads the true mask.
+    Returns {"obj_id", "images", "pvnet": [per-image], "innov": [per-image] or None, "curve": {...}}."""
+    from tqdm import tqdm
+    dev = resolve_device(device or ev.device)
+    pobj = load_checkpoint(pvnet_ckpt, "pvnet")
+    pvnet = model_from_checkpoint(pobj, dev)
+    tcfg = pobj["meta"]["train_config"]
+    out_hw = (int(tcfg["height"]), int(tcfg["width"]))
+    obj = load_object_model(root, obj_id)
+    ds = PoseDataset(root, splits=(ev.split,), obj_id=obj_id, out_hw=out_hw, augment=None, return_raw=True,
+                     num_keypoints=int(pobj["meta"]["num_keypoints"]))
+    innov = None
+    if innov_ckpt is not None:
+        iobj = load_checkpoint(innov_ckpt, "innov")
+        if int(iobj["meta"]["num_keypoints"]) != ds.num_keypoints:
+            raise EvaluationError(f"{innov_ckpt}: {iobj['meta']['num_keypoints']} keypoints, the data has "
+                                  f"{ds.num_keypoints}")
+        innov = model_from_checkpoint(iobj, dev)
+    order = target_indices(ds, obj_id, ev.test_targets)
+    if ev.max_images:
+        order = order[:ev.max_images]
+    n = len(order)
+    if n == 0:
+        raise EvaluationError(f"{root}: no test images of object {obj_id} in split '{ev.split}'")
+    first = ds[order[0]]
+    M.check_units(obj.pts, first["t_m2c"].numpy(), obj.diameter)
+    gen = torch.Generator(device=dev).manual_seed(ev.seed)
+    res_pv, res_in, overlays = [], [], []
+    overlay_ts = [0, ev.t_max // 3, 2 * ev.t_max // 3, ev.t_max]
+    record_ts = set(range(0, ev.t_max + 1, max(1, ev.record_every))) | set(overlay_ts)
+    curve = {"t": sorted(record_ts), "sd": {t: [] for t in record_ts}, "add_ok": {t: [] for t in record_ts},
+             "add": {t: [] for t in record_ts}}
+    bar = tqdm(total=n, desc=f"evaluate obj {obj_id}", unit="img", disable=not progress)
+    for s0 in range(0, n, ev.batch_size):
+        samples = [ds[i] for i in order[s0:s0 + ev.batch_size]]
+        if mask_override is not None:
+            for s in samples:
+                s["mask"] = mask_override(s)
+        img = torch.stack([s["img"] for s in samples]).to(dev)
+        kpts_gt = torch.stack([s["kpts_2d"] for s in samples]).to(dev)
+        K_out = [s["K"].double().numpy() for s in samples]
+        K_src = [_source_K(s["K"], s["affine"]) for s in samples]
+        gts = [(s["R_m2c"].double().numpy(), s["t_m2c"].double().numpy()) for s in samples]
+        out = pvnet(img)
+        pmask = out["seg"].argmax(1) > 0
+        X0 = normalize_field(out["vertex"].float()) * pmask.unsqueeze(1)
+        poses0 = pose_from_field(pmask, X0, obj.kpts_3d, K_out, ev, gen)
+        sd0 = _sd(X0, pmask, kpts_gt)
+        for b, p in enumerate(poses0):
+            r = {"index": int(samples[b]["index"]), "reason": p["reason"], "sd": float(sd0[b]),
+                 **score_pose(p["R"], p["t"], *gts[b], K_src[b], obj), "R": p["R"], "t": p["t"]}
+            res_pv.append(r)
+        if innov is not None:
+            curve_batch = {}
+
+            def on_iter(t, X, active):
+                if t not in record_ts:
+                    return
+                sds = _sd(X, pmask, kpts_gt)
+                poses = pose_from_field(pmask, X, obj.kpts_3d, K_out, ev, gen) if t else poses0
+                curve_batch[t] = (sds, [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj)
+                                        for b, q in enumerate(poses)], poses)
+
+            rr = refine(X0, pmask, network_innovation(innov, img), alpha=ev.alpha, t_max=ev.t_max, tol=ev.tol,
+                        callback=on_iter)
+            posesT = pose_from_field(pmask, rr.X, obj.kpts_3d, K_out, ev, gen)
+            sdT = _sd(rr.X, pmask, kpts_gt)
+            scoresT = [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj) for b, q in enumerate(posesT)]
+            for t in sorted(record_ts):
+                # the callback ran at every t until all images stopped; later t keep the final state
+                sds, scores, _ = curve_batch.get(t, (sdT, scoresT, posesT))
+                curve["sd"][t] += [float(v) for v in sds]
+                curve["add_ok"][t] += [bool(sc["add_ok"]) for sc in scores]
+                curve["add"][t] += [sc["add"] for sc in scores]
+            for b, p in enumerate(posesT):
+                r = {"index": int(samples[b]["index"]), "reason": p["reason"], "sd": float(sdT[b]),
+                     "iterations": int(rr.iterations[b]), "converged": bool(rr.converged[b]),
+                     **scoresT[b], "R": p["R"], "t": p["t"]}
+                res_in.append(r)
+            if overlay_dir is not None and len(overlays) < ev.overlays:
+                for b in range(len(samples)):
+                    if len(overlays) >= ev.overlays:
+                        break
+                    steps = [(t, curve_batch.get(t, (None, None, posesT))[2][b]) for t in overlay_ts]
+                    overlays.append((samples[b], K_out[b], gts[b], steps))
+        elif overlay_dir is not None and len(overlays) < ev.overlays:
+            for b in range(len(samples)):
+                if len(overlays) < ev.overlays:
+                    overlays.append((samples[b], K_out[b], gts[b], [(0, poses0[b])]))
+        bar.update(len(samples))
+    bar.close()
+    if overlay_dir is not None:
+        from .report import write_overlays
+        write_overlays(overlays, obj, Path(overlay_dir), obj_id)
+    summary_curve = None
+    if innov is not None:
+        ts = sorted(record_ts)
+        summary_curve = {"t": ts, "rho": [ev.alpha * t for t in ts],
+                         "sd": [float(np.nanmean(curve["sd"][t])) for t in ts],
+                         "add_acc": [100.0 * float(np.mean(curve["add_ok"][t])) for t in ts]}
+    return {"obj_id": obj_id, "images": n, "symmetric": obj.symmetric, "diameter": obj.diameter,
+            "pvnet": res_pv, "innov": res_in if innov is not None else None, "curve": summary_curve}

@@ -1,0 +1,171 @@
+"""The stages of ``innovcnn run``: generate -> train PVNet -> train the Innovation CNN -> evaluate -> report.
+
+Each stage resumes: generation with ``--resume``; a model whose run holds ``done.json`` is not trained
+again, an interrupted one continues from its checkpoint; evaluation is rerun (it is cheap next to training).
+Run layout: ``RUNS/pvnet/obj_XXXXXX/``, ``RUNS/innov/obj_XXXXXX/``, ``RUNS/report/``, where RUNS defaults to
+``<dataset output>_runs``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+from datagen.config import PipelineConfig, resolve_path, to_dict
+
+from .config import load_sections
+from .train import TrainError, run_dir, train
+
+log = logging.getLogger(__name__)
+
+__all__ = ["runs_root", "train_stage", "evaluate_stage", "run_pipeline", "object_ids"]
+
+
+def runs_root(cfg: PipelineConfig, out: str | Path | None = None) -> Path:
+    return Path(out) if out else Path(str(cfg.output).rstrip("/") + "_runs")
+
+
+def object_ids(cfg: PipelineConfig, chosen: list | None) -> list[int]:
+    ids = [o.id for o in cfg.objects]
+    if chosen:
+        bad = [i for i in chosen if i not in ids]
+        if bad:
+            raise TrainError(f"objects {bad} are not in the pipeline (objects: {ids})")
+        return list(chosen)
+    return ids
+
+
+def train_stage(cfg: PipelineConfig, kind: str, data: Path, runs: Path, resume: bool = True,
+                device: str | None = None, where: str = "<pipeline>", progress: bool = True, tc=None,
+                pvnet_runs: Path | None = None) -> dict:
+    """Train ``kind`` for every configured object; finished runs (done.json) are skipped. ``tc`` overrides
+    the section's settings; ``pvnet_runs`` is where the frozen PVNets are (default ``runs``)."""
+    pv, inn, _ = load_sections(cfg, where)
+    tc = tc or (pv if kind == "pvnet" else inn)
+    pvnet_runs = pvnet_runs or runs
+    out = {}
+    for oid in object_ids(cfg, tc.objects):
+        rdir = run_dir(runs, kind, oid)
+        done = rdir / "done.json"
+        if done.is_file():
+            log.info("%s object %d: already trained (%s)", kind, oid, done)
+            out[oid] = json.loads(done.read_text())
+            continue
+        pvnet_ckpt = run_dir(pvnet_runs, "pvnet", oid) / "checkpoint.pt" if kind == "innov" else None
+        if kind == "innov" and tc.init == "pvnet" and not (run_dir(pvnet_runs, "pvnet", oid) / "done.json").is_file():
+            raise TrainError(f"{run_dir(pvnet_runs, 'pvnet', oid)}: PVNet for object {oid} is not trained yet "
+                             f"(run `innovcnn train ... --model pvnet` first)")
+        summary = train(kind, data, runs, oid, tc, pipeline_dict=to_dict(cfg),
+                        resume=resume and (rdir / "checkpoint.pt").exists(), device=device,
+                        pvnet_ckpt=pvnet_ckpt, progress=progress)
+        done.write_text(json.dumps(summary, indent=1))
+        out[oid] = summary
+    return out
+
+
+def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path | None = None,
+                   pvnet: str | None = None, innov: str | None = None, device: str | None = None,
+                   where: str = "<pipeline>", with_innov: bool = True, progress: bool = True,
+                   extra_settings: dict | None = None) -> dict:
+    """Evaluate every configured object and write the report. ``pvnet``/``innov`` override the checkpoint
+    (a file, for one object, or a runs folder)."""
+    from .evaluate import evaluate_object
+    from .report import write_report
+    pv, inn, ev = load_sections(cfg, where)
+    if ev.test_targets:
+        ev.test_targets = str(resolve_path(cfg, ev.test_targets))
+    report_dir = Path(report_dir) if report_dir else runs / "report"
+    results = []
+    ids = object_ids(cfg, ev.objects)
+
+    def ckpt(override, kind, oid):
+        if override is None:
+            return run_dir(runs, kind, oid) / "checkpoint.pt"
+        p = Path(override)
+        if p.is_dir():
+            return run_dir(p, kind, oid) / "checkpoint.pt"
+        if len(ids) > 1:
+            raise TrainError(f"--{kind} {p}: a single checkpoint file needs one object (set evaluate.objects)")
+        return p
+
+    t0 = time.perf_counter()
+    for oid in ids:
+        pp = ckpt(pvnet, "pvnet", oid)
+        if not pp.is_file():
+            raise TrainError(f"{pp}: checkpoint not found (train PVNet first: innovcnn train ... --model pvnet)")
+        ip = ckpt(innov, "innov", oid) if with_innov else None
+        if ip is not None and not ip.is_file():
+            if innov is not None:
+                raise TrainError(f"{ip}: Innovation CNN checkpoint not found")
+            log.warning("object %d: no Innovation CNN checkpoint (%s); evaluating PVNet alone", oid, ip)
+            ip = None
+        results.append(evaluate_object(data, oid, pp, ev, innov_ckpt=ip, device=device,
+                                       overlay_dir=report_dir / "overlays", progress=progress))
+    names = {o.id: o.name or str(o.id) for o in cfg.objects}
+    settings = {"evaluate": to_dict(ev), "pvnet_train": to_dict(pv), "innov_train": to_dict(inn),
+                "data": str(data), "seconds": round(time.perf_counter() - t0, 1), **(extra_settings or {})}
+    return write_report(results, report_dir, settings, names)
+
+
+def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<pipeline>",
+                   device: str | None = None, progress: bool = True) -> dict:
+    """The ablation table: the Innovation CNN trained once per variant of the ``ablation`` section (each a
+    set of overrides of ``innov``, e.g. ``no_autoencoder: {autoencoder: false}``) beside the pipeline's own
+    settings, all with the same PVNet and data, scored by the mean ADD(-S) over the evaluated objects (of the
+    final model). Writes ``RUNS/report/ablation.{md,json}``."""
+    from datagen.config import ConfigError, from_dict
+    from .config import InnovTrainConfig
+    from .evaluate import evaluate_object
+    from .report import ablation_markdown, summarize
+    if not cfg.ablation:
+        raise ConfigError(f"{where}: no 'ablation' section (variant name -> overrides of 'innov')")
+    _, inn, ev = load_sections(cfg, where)
+    variants = {"pipeline": {}, **cfg.ablation}
+    table = {}
+    for name, over in variants.items():
+        if not isinstance(over, dict):
+            raise ConfigError(f"{where}: 'ablation.{name}' must be a mapping of innov keys")
+        tc = from_dict(InnovTrainConfig, {**cfg.innov, **over}, where, prefix=f"ablation.{name}.")
+        vruns = runs if name == "pipeline" else runs / "ablation" / name
+        train_stage(cfg, "innov", data, vruns, device=device, where=where, progress=progress, tc=tc,
+                    pvnet_runs=runs)
+        adds = []
+        for oid in object_ids(cfg, ev.objects):
+            res = evaluate_object(data, oid, run_dir(runs, "pvnet", oid) / "checkpoint.pt", ev,
+                                  innov_ckpt=run_dir(vruns, "innov", oid) / "checkpoint.pt", device=device,
+                                  progress=progress)
+            adds.append(summarize(res)["innov"]["add_s"])
+        table[name] = {"settings": {k: getattr(tc, k) for k in ("autoencoder", "backprop", "init", "update")},
+                       "add_s": sum(adds) / len(adds)}
+    out = runs / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ablation.json").write_text(json.dumps(table, indent=1))
+    (out / "ablation.md").write_text("# Ablation (mean ADD(-S) %, final models)\n\n" + ablation_markdown(table))
+    return table
+
+
+def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, progress: bool = True) -> dict:
+    """generate -> train PVNet -> train Innovation -> evaluate, each resuming."""
+    from datagen.generate import generate
+    load_sections(cfg, where)                       # fail on a bad section before hours of generation
+    data = Path(cfg.output)
+    runs = runs_root(cfg)
+    t0 = time.perf_counter()
+    timings = {}
+    gen_summary = generate(cfg, out=data, resume=True, progress=progress)
+    timings["generate_s"] = gen_summary["seconds"]
+    t = time.perf_counter()
+    train_stage(cfg, "pvnet", data, runs, device=device, where=where, progress=progress)
+    timings["train_pvnet_s"] = round(time.perf_counter() - t, 1)
+    t = time.perf_counter()
+    train_stage(cfg, "innov", data, runs, device=device, where=where, progress=progress)
+    timings["train_innov_s"] = round(time.perf_counter() - t, 1)
+    t = time.perf_counter()
+    rep = evaluate_stage(cfg, data, runs, device=device, where=where, progress=progress,
+                         extra_settings={"timings": timings})
+    timings["evaluate_s"] = round(time.perf_counter() - t, 1)
+    timings["total_s"] = round(time.perf_counter() - t0, 1)
+    log.info("pipeline done in %.1f s: %s", timings["total_s"], rep["report"])
+    return {"report": rep["report"], "timings": timings, "summaries": rep["summaries"]}

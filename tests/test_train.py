@@ -1,0 +1,108 @@
+"""Training: a tiny PVNet learns, checkpoints resume at the same step, bad checkpoints are refused."""
+import dataclasses
+
+import pytest
+import torch
+
+from bop_fixture import write_tiny_bop
+from innovcnn.config import InnovTrainConfig, PVNetTrainConfig, learning_rate
+from innovcnn.train import TrainError, load_checkpoint, train
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    write_tiny_bop(root, n_images=64, split="train_render", seed=3)
+    write_tiny_bop(root, n_images=8, split="test", seed=3, scene_id=0)
+    return root
+
+
+def _cfg(**kw):
+    base = dict(epochs=100, batch_size=8, lr=3e-3, height=64, width=80, splits=["train_render"], num_workers=0,
+                val_every=0, net_width=0.25)
+    base.update(kw)
+    c = PVNetTrainConfig(**base)
+    c.augment = dataclasses.replace(c.augment, enable=False)
+    return c
+
+
+def test_learning_rate_schedules():
+    c = PVNetTrainConfig()
+    assert learning_rate(c, 0) == pytest.approx(1e-3)
+    assert learning_rate(c, 10) == pytest.approx(0.85e-3)
+    assert learning_rate(c, 25) == pytest.approx(1e-3 * 0.85 ** 2)
+    assert learning_rate(c, 10_000) == pytest.approx(1e-5)          # the floor
+    h = dataclasses.replace(c, lr_schedule="halve")
+    assert learning_rate(h, 19) == pytest.approx(1e-3) and learning_rate(h, 20) == pytest.approx(5e-4)
+
+
+def test_tiny_pvnet_loss_halves(tiny_data, tmp_path):
+    torch.set_num_threads(2)
+    s = train("pvnet", tiny_data, tmp_path, 1, _cfg(max_steps=50), progress=False)
+    assert s["steps"] == 50
+    assert s["last_loss"] < 0.5 * s["first_loss"], s
+    ck = load_checkpoint(tmp_path / "pvnet" / "obj_000001" / "checkpoint.pt", "pvnet")
+    assert ck["meta"]["step"] == 50 and ck["meta"]["num_keypoints"] == 9
+
+
+def test_resume_continues_from_same_step(tiny_data, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    train("pvnet", tiny_data, a, 1, _cfg(max_steps=12), progress=False)       # uninterrupted: 12 steps
+    train("pvnet", tiny_data, b, 1, _cfg(max_steps=5), progress=False)        # interrupted after 5
+    with pytest.raises(TrainError, match="--resume"):
+        train("pvnet", tiny_data, b, 1, _cfg(max_steps=12), progress=False)
+    s = train("pvnet", tiny_data, b, 1, _cfg(max_steps=12), resume=True, progress=False)
+    assert s["steps"] == 12
+    wa = load_checkpoint(a / "pvnet" / "obj_000001" / "checkpoint.pt")["model"]
+    wb = load_checkpoint(b / "pvnet" / "obj_000001" / "checkpoint.pt")["model"]
+    for k in wa:
+        assert torch.allclose(wa[k].float(), wb[k].float(), atol=1e-5), k
+
+
+def test_bad_checkpoints_are_refused(tiny_data, tmp_path):
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(TrainError, match="corrupt.pt"):
+        load_checkpoint(corrupt)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"conv1.weight": torch.zeros(1)}, foreign)
+    with pytest.raises(TrainError, match="not an innovcnn checkpoint"):
+        load_checkpoint(foreign)
+    with pytest.raises(TrainError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+    train("pvnet", tiny_data, tmp_path / "r", 1, _cfg(max_steps=1), progress=False)
+    with pytest.raises(TrainError, match="expected 'innov'"):
+        load_checkpoint(tmp_path / "r" / "pvnet" / "obj_000001" / "checkpoint.pt", "innov")
+
+
+def test_dataset_errors_surface(tiny_data, tmp_path):
+    with pytest.raises(ValueError, match="train_fuse"):
+        train("pvnet", tiny_data, tmp_path, 1, _cfg(splits=["train_fuse"], max_steps=1), progress=False)
+    with pytest.raises(ValueError, match="object 7|objects"):
+        train("pvnet", tiny_data, tmp_path, 7, _cfg(max_steps=1), progress=False)
+
+
+def _icfg(**kw):
+    c = InnovTrainConfig(epochs=100, batch_size=4, lr=1e-3, height=64, width=80, splits=["train_render"],
+                         num_workers=0, val_every=0, init="gt_noise", noise=0.02, **kw)
+    c.net_width = 0.25
+    c.augment = dataclasses.replace(c.augment, enable=False)
+    return c
+
+
+def test_tiny_innovation_loss_falls(tiny_data, tmp_path):
+    torch.manual_seed(0)
+    s = train("innov", tiny_data, tmp_path, 1, _icfg(max_steps=40), progress=False)
+    assert s["steps"] == 40
+    assert s["last_loss"] < 0.7 * s["first_loss"], s
+
+
+def test_innovation_from_pvnet_needs_checkpoint(tiny_data, tmp_path):
+    c = _icfg(max_steps=2)
+    c.init = "pvnet"
+    with pytest.raises(TrainError, match="PVNet checkpoint"):
+        train("innov", tiny_data, tmp_path, 1, c, progress=False)
+    train("pvnet", tiny_data, tmp_path, 1, _cfg(max_steps=2), progress=False)
+    s = train("innov", tiny_data, tmp_path, 1, c, pvnet_ckpt=tmp_path / "pvnet" / "obj_000001" / "checkpoint.pt",
+              progress=False)
+    assert s["steps"] == 2
