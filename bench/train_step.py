@@ -77,7 +77,6 @@ def main():
                     loss.backward()
                     opt.step()
             print(f"| {kind} | {B} | {time_steps(step, args.steps, dev):.0f} |", flush=True)
-            del net, opt
 
 
 if __name__ == "__main__":

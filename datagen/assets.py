@@ -18,8 +18,6 @@ Regenerate with ``python -m datagen.assets [--out DIR]`` (default: the repositor
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -27,7 +25,7 @@ from typing import Callable
 import numpy as np
 from PIL import Image
 
-from .mesh import diameter
+from .mesh import atomic_write_bytes, diameter
 
 __all__ = ["DemoObject", "DemoGeometry", "DEMO_OBJECTS", "build_object", "make_texture", "write_textured_obj",
            "make_demo_assets", "grid_surface", "TEXTURE_SIZE"]
@@ -352,20 +350,6 @@ def build_object(obj: DemoObject | str) -> DemoGeometry:
 # ---------------------------------------------------------------------------------------------- write
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_textured_obj(path: str | Path, geom: DemoGeometry, name: str) -> list[Path]:
     """Write ``path`` (.obj, mm), its ``.mtl`` (opaque, ``map_Kd``) and the texture ``.png`` beside it.
 
@@ -378,8 +362,8 @@ def write_textured_obj(path: str | Path, geom: DemoGeometry, name: str) -> list[
     mtl, png = path.with_suffix(".mtl"), path.with_suffix(".png")
     buf = io.BytesIO()
     Image.fromarray(geom.texture, "RGB").save(buf, format="PNG", optimize=True)
-    _atomic_write(png, buf.getvalue())
-    _atomic_write(mtl, (f"# {name}: datagen demo object material (opaque)\nnewmtl {name}\n"
+    atomic_write_bytes(png, buf.getvalue())
+    atomic_write_bytes(mtl, (f"# {name}: datagen demo object material (opaque)\nnewmtl {name}\n"
                         "Ka 1.000000 1.000000 1.000000\nKd 1.000000 1.000000 1.000000\n"
                         "Ks 0.150000 0.150000 0.150000\nNs 20.000000\nd 1.000000\nillum 2\n"
                         f"map_Kd {png.name}\n").encode())
@@ -390,7 +374,7 @@ def write_textured_obj(path: str | Path, geom: DemoGeometry, name: str) -> list[
     lines.append(f"usemtl {name}")
     f1, t1 = geom.faces + 1, geom.faces_uv + 1
     lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(f1.tolist(), t1.tolist())]
-    _atomic_write(path, ("\n".join(lines) + "\n").encode())
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
     return [path, mtl, png]
 
 
@@ -441,7 +425,7 @@ def make_demo_assets(out_dir: str | Path = _DEFAULT_OUT) -> list[Path]:
                      "faces": len(geom.faces), "vertices": len(geom.vertices),
                      "diameter": diameter(geom.vertices), "size": size})
         log.info("%s: %d faces, diameter %.2f mm", path, len(geom.faces), rows[-1]["diameter"])
-    _atomic_write(out_dir / "README.md", _readme(rows).encode())
+    atomic_write_bytes(out_dir / "README.md", _readme(rows).encode())
     return objs
 
 

@@ -32,6 +32,7 @@ from torch.utils.data import Dataset
 from datagen.bop import BopError, iter_split, load_keypoints
 from datagen.targets import vector_field
 from innovcnn.augment import AugmentConfig, augment as augment_sample
+from innovcnn.fields import vector_field_torch as batch_vector_field  # the loader's name for it
 
 __all__ = ["DatasetError", "PoseDataset", "IMAGENET_MEAN", "IMAGENET_STD", "batch_vector_field", "normalize_image",
            "project_points", "read_image", "read_mask", "worker_init_fn"]
@@ -96,27 +97,6 @@ def normalize_image(img: np.ndarray) -> np.ndarray:
         out[c] *= _NORM_SCALE[c]
         out[c] += _NORM_BIAS[c]
     return out
-
-
-def batch_vector_field(mask: torch.Tensor, kpts_2d: torch.Tensor) -> torch.Tensor:
-    """Batched torch form of :func:`datagen.targets.vector_field`, on the inputs' device.
-
-    Args:
-        mask: (B, H, W) visible masks (nonzero = object).
-        kpts_2d: (B, K, 2) keypoints, pixels (x, y), pixel centres at integers.
-    Returns:
-        (B, 2K, H, W) float32: (k - p) / ||k - p|| inside the mask, channels [k0x, k0y, k1x, ...]; zero
-        outside the mask and on a pixel that is exactly a keypoint.
-    """
-    B, H, W = mask.shape
-    kp = kpts_2d.to(torch.float32)
-    xs = torch.arange(W, device=kp.device, dtype=torch.float32)
-    ys = torch.arange(H, device=kp.device, dtype=torch.float32)
-    dx = (kp[:, :, 0, None, None] - xs[None, None, None, :]).expand(B, kp.shape[1], H, W)
-    dy = (kp[:, :, 1, None, None] - ys[None, None, :, None]).expand(B, kp.shape[1], H, W)
-    n = torch.sqrt(dx * dx + dy * dy)
-    inv = torch.where(n > 0, 1.0 / n.clamp_min(1e-30), torch.zeros_like(n)) * (mask[:, None] != 0)
-    return torch.stack([dx * inv, dy * inv], dim=2).reshape(B, 2 * kp.shape[1], H, W)
 
 
 def worker_init_fn(worker_id: int) -> None:

@@ -12,22 +12,21 @@ from torch import Tensor
 __all__ = ["vector_field_torch", "normalize_field"]
 
 
-def vector_field_torch(mask: Tensor, kpts_2d: Tensor) -> Tensor:
+def vector_field_torch(mask: Tensor, kpts_2d: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
     """Unit vectors from mask pixels to keypoints.
 
     Args:
         mask: (B, H, W) bool or 0/1.
         kpts_2d: (B, K, 2) pixels (x, y).
     Returns:
-        (B, 2K, H, W) in the dtype of ``kpts_2d`` (float32 at least); zero outside the mask and on a keypoint.
+        (B, 2K, H, W) in ``dtype`` on the inputs' device; zero outside the mask and on a keypoint.
     """
     B, H, W = mask.shape
     K = kpts_2d.shape[1]
-    dtype = kpts_2d.dtype if kpts_2d.dtype.is_floating_point else torch.float32
     ys = torch.arange(H, device=mask.device, dtype=dtype).view(1, 1, H, 1)
     xs = torch.arange(W, device=mask.device, dtype=dtype).view(1, 1, 1, W)
-    dx = kpts_2d[..., 0].to(dtype).view(B, K, 1, 1) - xs
-    dy = kpts_2d[..., 1].to(dtype).view(B, K, 1, 1) - ys
+    dx = kpts_2d[..., 0].to(device=mask.device, dtype=dtype).view(B, K, 1, 1) - xs
+    dy = kpts_2d[..., 1].to(device=mask.device, dtype=dtype).view(B, K, 1, 1) - ys
     n = torch.sqrt(dx * dx + dy * dy)
     inv = torch.where(n > 0, 1.0 / n.clamp_min(1e-12), torch.zeros_like(n))
     m = (mask > 0).to(dtype).view(B, 1, H, W)

@@ -30,7 +30,6 @@ from tqdm import tqdm
 
 from datagen.config import to_dict
 
-from .augment import AugmentConfig
 from .config import InnovTrainConfig, PVNetTrainConfig, learning_rate
 from .data import PoseDataset
 from .fields import normalize_field, vector_field_torch

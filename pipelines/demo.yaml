@@ -27,25 +27,25 @@ generate: {workers: 2, scene_size: 200, shard_size: 50}
 # training at 64x80 with half-width nets (a CPU budget); the paper: 120x160, full width, batch 64, 50 epochs
 pvnet:
   epochs: 100
-  max_steps: 400
+  max_steps: 600
   batch_size: 16
   lr: 0.001
   height: 64
   width: 80
   net_width: 0.5
   val_every: 0
-  num_workers: 2
+  num_workers: 0
   objects: [1, 2]
 innov:
   epochs: 100
-  max_steps: 120
+  max_steps: 300
   batch_size: 16
   lr: 0.001
   height: 64
   width: 80
   net_width: 0.5
   val_every: 0
-  num_workers: 2
+  num_workers: 0
   objects: [1, 2]
   T: 2
   alpha: 0.6
