@@ -106,3 +106,22 @@ def test_innovation_from_pvnet_needs_checkpoint(tiny_data, tmp_path):
     s = train("innov", tiny_data, tmp_path, 1, c, pvnet_ckpt=tmp_path / "pvnet" / "obj_000001" / "checkpoint.pt",
               progress=False)
     assert s["steps"] == 2
+
+
+def test_ddp_with_torchrun_splits_the_data(tiny_data, tmp_path):
+    """WORLD_SIZE > 1 (torchrun, gloo on CPU): each rank takes its share of every epoch, rank 0 saves."""
+    import shutil
+    import subprocess
+    import sys
+
+    import yaml
+    torchrun = shutil.which("torchrun", path=str(__import__("pathlib").Path(sys.executable).parent))
+    p = tmp_path / "p.yaml"
+    p.write_text(yaml.safe_dump({"output": str(tiny_data), "objects": [{"id": 1, "mesh": "unused.ply"}],
+                                 "pvnet": {"epochs": 2, "batch_size": 8, "height": 64, "width": 80, "net_width": 0.25,
+                                           "num_workers": 0, "val_every": 0, "splits": ["train_render"]}}))
+    r = subprocess.run([torchrun, "--nproc_per_node", "2", "-m", "innovcnn.cli", "-q", "train", str(p), "--model",
+                        "pvnet", "--out", str(tmp_path / "runs")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    ck = load_checkpoint(tmp_path / "runs" / "pvnet" / "obj_000001" / "checkpoint.pt", "pvnet")
+    assert ck["meta"]["epoch"] == 2 and ck["meta"]["step"] == 2 * (64 // 2 // 8)
