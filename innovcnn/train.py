@@ -222,8 +222,13 @@ class _Loader:
 
 
 def _stack(samples: list, device: torch.device) -> dict:
-    return {k: torch.stack([s[k] for s in samples]).to(device, non_blocking=True)
-            for k in samples[0] if isinstance(samples[0][k], torch.Tensor)}
+    """Batch the samples on ``device``; the vector-field target is computed there from the augmented mask
+    and keypoints (the loader leaves it out: it is most of a sample's bytes)."""
+    b = {k: torch.stack([s[k] for s in samples]).to(device, non_blocking=True)
+         for k in samples[0] if isinstance(samples[0][k], torch.Tensor)}
+    if "vertex" not in b:
+        b["vertex"] = vector_field_torch(b["mask"], b["kpts_2d"])
+    return b
 
 
 @torch.no_grad()
@@ -234,7 +239,8 @@ def validate(kind: str, model, pvnet, data_root, obj_id: int, tc, dev: torch.dev
     if not (root / "test").is_dir():
         return None
     try:
-        ds = PoseDataset(root, splits=("test",), obj_id=obj_id, out_hw=(tc.height, tc.width), augment=None)
+        ds = PoseDataset(root, splits=("test",), obj_id=obj_id, out_hw=(tc.height, tc.width), augment=None,
+                         with_vertex=False)
     except ValueError:
         return None
     idx = np.arange(min(len(ds), tc.val_images))
@@ -285,7 +291,7 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     torch.manual_seed(tc.seed)
     aug = tc.augment if tc.augment.enable else None
     ds = PoseDataset(data_root, splits=tc.splits, obj_id=obj_id, out_hw=(tc.height, tc.width), augment=aug,
-                     seed=tc.seed)
+                     seed=tc.seed, with_vertex=False)
     if len(ds) == 0:
         raise TrainError(f"{data_root}: no samples of object {obj_id} in {tc.splits}")
     K = ds.num_keypoints
