@@ -248,13 +248,32 @@ def _gl_classes():
             P[3, 2] = -1.0
             return P
 
+    class ProgramCache(pyrender.shader_program.ShaderProgramCache):
+        """pyrender's shader cache keyed by shader files and defines only. pyrender also keys by
+        ``OpenGL.contextdata.getContext()``, which on OSMesa is a new ctypes pointer at every call (compared
+        by identity), so every pass missed the cache and compiled a new program that was never freed
+        (~3 MB and a shader compile per colour frame). One cache serves one renderer in one context."""
+
+        def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+            defines = dict(defines or {})
+            files = [f for f in (vertex_shader, fragment_shader, geometry_shader) if f is not None]
+            key = (tuple(os.path.basename(f) for f in files), tuple(sorted(defines.items())))
+            program = self._program_cache.get(key)
+            if program is None:
+                paths = [os.path.join(self.shader_dir, f) for f in files] + [None] * (3 - len(files))
+                program = self._program_cache[key] = pyrender.shader_program.ShaderProgram(
+                    vertex_shader=paths[0], fragment_shader=paths[1], geometry_shader=paths[2], defines=defines)
+            return program
+
     class FBORenderer(pyrender.Renderer):
         """pyrender's renderer with its own offscreen framebuffers: single-sampled unless
         ``multisample_pass`` is set, no resolve blit when single-sampled, float64 depth linearisation,
-        and no GL calls from ``__del__`` (resources are freed by :meth:`delete` only)."""
+        a shader cache that hits on every platform (:class:`ProgramCache`), and no GL calls from
+        ``__del__`` (resources are freed by :meth:`delete` only)."""
 
         def __init__(self, width, height):
             super().__init__(width, height)
+            self._program_cache = ProgramCache()
             self.multisample_pass = False
             self._fbos = {}   # samples -> (framebuffer, colour rb, depth rb, (w, h))
 

@@ -1,0 +1,619 @@
+"""Dataset generation: shards, workers, resume, and the dataset-level files.
+
+Work is split into shards (``shard_size`` consecutive images of one BOP scene of ``scene_size`` images).
+A shard writes its image files into the scene's temporary folder ``<split>/.<scene>.tmp/`` and, once all are
+written, an atomic marker ``.done_<first>.json`` holding its JSON entries. When every shard of a scene is
+done the parent writes the scene JSON files and renames the folder to ``<split>/<scene>``. So a finished scene
+is never rewritten, ``--resume`` skips finished scenes and shards, and a killed run leaves nothing a later
+run trusts (a shard without its marker is redone; stray ``*.tmp`` files and markers are swept).
+
+A run owns the folder through ``.datagen_run.json`` (run id, pid, host). Workers check it before every image
+and before a marker: a worker orphaned by a killed parent (loky workers go on with their queue) stops as
+soon as a later run takes the folder over, so it cannot write into a scene the new run finalises. A run
+refuses a folder whose owner is alive on this host.
+
+Seeds: image ``i`` of object ``o`` in split ``s`` draws all its randomness from
+``numpy.random.default_rng([seed, o, SPLIT_CODES[s], i])`` (``o = 0`` for multi-object splits), so the
+output is the same for any number of workers, any backend and any interruption.
+
+Scene numbering: per-object splits (train_render) put object ``o``'s image ``i`` in scene
+``o * 1000 + i // scene_size``; multi-object splits (train_fuse, test) in scene ``i // scene_size``.
+
+Phases: the rendered and test splits first; the fused split cuts out of the finished rendered split, so it
+runs second. With ``objects`` a subset, the fused split is skipped (with a warning) while the rendered split
+of some pipeline object is unfinished; a later run with ``--resume`` makes it.
+
+Disk: after every shard the space still needed is estimated from the bytes written so far (+5 %) and checked
+against the free space; a full disk (ENOSPC, or an image OpenCV failed to write) stops the run with a
+GenerationError; finished scenes and shards are kept for ``--resume``.
+
+Worker threads: each worker sets ``LP_NUM_THREADS`` (Mesa llvmpipe's rasteriser threads) before its GL
+context starts: the parent's ``LP_NUM_THREADS`` if set, else ``cpu_count // workers``; on a remote dask
+scheduler the workers' own environment is kept.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import errno
+import json
+import logging
+import os
+import shutil
+import socket
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from . import bop
+from . import mesh as meshmod
+from .config import ConfigError, PipelineConfig, to_dict
+from .context import get_context, load_objects
+from .writer import make_scene_dirs, write_frame, write_scene_json
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Shard", "ShardResult", "plan_shards", "generate", "GenerationError", "SPLIT_CODES", "image_rng",
+           "FRAME_MAKERS", "prepare_output", "write_dataset_files", "run_shard", "finalize_scene",
+           "pending_shards", "tmp_scene_dir", "config_differences", "RUN_FILE", "RUN_ONLY_KEYS"]
+
+SPLIT_CODES = {"train_render": 1, "train_fuse": 2, "test": 3}
+PER_OBJECT_SPLITS = ("train_render",)
+RUN_ONLY_KEYS = ("generate.workers", "generate.backend", "generate.scheduler", "output")
+RUN_FILE = ".datagen_run.json"
+# temporary names of the dataset-level files (atomic writes cut short by a kill)
+_OWN_TMP = ("dataset.yaml.tmp", "camera.json.tmp", "keypoints.json.tmp", RUN_FILE + ".tmp")
+_DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+_DISK_MARGIN = 1.05                  # the estimate of the space still needed, times this
+
+
+class GenerationError(RuntimeError):
+    """Generation cannot go on (disk full, output folder in use, incompatible resume); one-line message."""
+
+
+def image_rng(seed: int, obj_id: int, split: str, index: int) -> np.random.Generator:
+    """The generator of one image; depends on (seed, object, split, index) alone."""
+    return np.random.default_rng([int(seed), int(obj_id), SPLIT_CODES[split], int(index)])
+
+
+def _frame_makers():
+    from . import scenes
+    makers = {"train_render": scenes.rendered_frame, "test": scenes.test_frame}
+    try:
+        from . import compose
+        makers["train_fuse"] = compose.fused_frame
+    except ImportError:  # fusion module not present in this build
+        pass
+    return makers
+
+
+FRAME_MAKERS = _frame_makers
+
+
+def _human(nbytes: float) -> str:
+    for unit, size in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if abs(nbytes) >= size:
+            return f"{nbytes / size:.2f} {unit}"
+    return f"{nbytes:.0f} B"
+
+
+@dataclass(frozen=True)
+class Shard:
+    split: str
+    obj_id: int          # 0 for multi-object splits
+    scene_id: int
+    first: int           # first local image index (seeding index) of the shard
+    count: int
+    scene_first: int     # local index of the scene's first image
+
+    @property
+    def im_ids(self) -> range:
+        return range(self.first - self.scene_first, self.first - self.scene_first + self.count)
+
+
+@dataclass
+class ShardResult:
+    """What a worker reports for one shard: bytes of image files written, seconds, and the worker process
+    (pid, its LP_NUM_THREADS, the id of its renderer or None when the shard rendered nothing)."""
+    shard: Shard
+    nbytes: int
+    seconds: float
+    pid: int
+    lp_num_threads: str | None
+    renderer_id: int | None
+
+
+def plan_shards(cfg: PipelineConfig, objects: list[int] | None = None) -> list[Shard]:
+    """Every shard of the configured splits, in a fixed order (``objects`` restricts the per-object
+    splits)."""
+    g = cfg.generate
+    oids = objects or [o.id for o in cfg.objects]
+    shards = []
+
+    def add(split, oid, n, scene_base):
+        for s0 in range(0, n, g.scene_size):
+            scene_id = scene_base + s0 // g.scene_size
+            for f in range(s0, min(s0 + g.scene_size, n), g.shard_size):
+                shards.append(Shard(split, oid, scene_id, f, min(g.shard_size, n - f, s0 + g.scene_size - f), s0))
+
+    for oid in oids:
+        add("train_render", oid, cfg.train_render.count, oid * 1000)
+    add("train_fuse", 0, cfg.train_fuse.count, 0)
+    add("test", 0, cfg.test.count, 0)
+    return shards
+
+
+# ------------------------------------------------------------------------------------- run ownership
+
+
+def _read_run(root: Path) -> dict | None:
+    try:
+        return json.loads((Path(root) / RUN_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:                                   # a killed process not yet reaped by its parent is a zombie
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def _refuse_if_in_use(root: Path) -> None:
+    """GenerationError while the run that owns ``root`` is alive on this host."""
+    old = _read_run(root)
+    if old and old.get("host") == socket.gethostname() and isinstance(old.get("pid"), int) \
+            and old["pid"] != os.getpid() and _pid_alive(old["pid"]):
+        raise GenerationError(f"{root}: output folder in use by another datagen run (pid {old['pid']}); "
+                              f"wait for it, or delete {Path(root) / RUN_FILE} if that run is gone")
+
+
+def _claim_run(root: Path) -> str:
+    """Take the folder over for this run (a run of another host is taken over with a warning)."""
+    _refuse_if_in_use(root)
+    old = _read_run(root)
+    host = socket.gethostname()
+    if old and old.get("host") != host:
+        log.warning("%s: taking over from a run on host %s (pid %s); make sure it has stopped", root,
+                    old.get("host"), old.get("pid"))
+    run_id = uuid.uuid4().hex
+    bop.write_json_atomic(Path(root) / RUN_FILE, {"run_id": run_id, "pid": os.getpid(), "host": host,
+                                                  "started": time.time()})
+    return run_id
+
+
+def _release_run(root: Path, run_id: str) -> None:
+    old = _read_run(root)
+    if old and old.get("run_id") == run_id:
+        with contextlib.suppress(FileNotFoundError):
+            (Path(root) / RUN_FILE).unlink()
+
+
+def _check_owner(root: Path, run_id: str | None) -> None:
+    if run_id is None:
+        return
+    cur = _read_run(root)
+    if not cur or cur.get("run_id") != run_id:
+        raise GenerationError(f"{root}: the output folder was taken over by another run "
+                              f"(pid {cur.get('pid') if cur else '?'}); this run's shard stops")
+
+
+# --------------------------------------------------------------------------------------- shard worker
+
+
+def _done_marker(tmp_scene: Path, first: int) -> Path:
+    return tmp_scene / f".done_{first:06d}.json"
+
+
+def tmp_scene_dir(root: Path, split: str, scene_id: int) -> Path:
+    return Path(root) / split / f".{scene_id:06d}.tmp"
+
+
+def _frame_files(scene: Path, im_id: int, frame) -> list[Path]:
+    files = [bop.rgb_path(scene, im_id)]
+    if frame.depth is not None:
+        files.append(bop.depth_path(scene, im_id))
+    for j in range(len(frame.instances)):
+        files += [bop.mask_path(scene, im_id, j), bop.mask_visib_path(scene, im_id, j)]
+    return files
+
+
+def _disk_full_error(where: Path, exc: BaseException | None = None) -> GenerationError:
+    try:
+        free = f"; {_human(shutil.disk_usage(where if where.exists() else where.parent).free)} free"
+    except OSError:
+        free = ""
+    what = f" ({exc.strerror})" if isinstance(exc, OSError) and exc.strerror else ""
+    return GenerationError(f"disk full while writing {where}{what}{free}: finished scenes are kept; free "
+                           f"space and run again with --resume")
+
+
+def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
+              run_id: str | None = None) -> ShardResult:
+    """Generate and write one shard (in a worker process).
+
+    ``threads`` > 0 sets LP_NUM_THREADS before this process's GL context starts. ``run_id``: the run that
+    owns ``root``; the shard stops (GenerationError) once the folder belongs to another run."""
+    if threads:
+        os.environ["LP_NUM_THREADS"] = str(threads)
+    t0 = time.perf_counter()
+    root = Path(root)
+    ctx = get_context(cfg)
+    try:
+        from .compose import DATASET_ROOT_KEY
+        ctx.cache[DATASET_ROOT_KEY] = str(root)   # the context is shared by configs differing in output only
+    except ImportError:
+        pass
+    maker = FRAME_MAKERS()[shard.split]
+    tmp = tmp_scene_dir(root, shard.split, shard.scene_id)
+    entries = {}
+    nbytes = 0
+    try:
+        _check_owner(root, run_id)
+        make_scene_dirs(tmp)
+        for k, im_id in enumerate(shard.im_ids):
+            index = shard.first + k
+            rng = image_rng(cfg.seed, shard.obj_id, shard.split, index)
+            frame = maker(ctx, rng, shard.obj_id) if shard.split in PER_OBJECT_SPLITS else maker(ctx, rng)
+            _check_owner(root, run_id)
+            entries[im_id] = write_frame(tmp, im_id, frame, cfg.generate.jpeg_quality)
+            for p in _frame_files(tmp, im_id, frame):     # cv2.imwrite reports a full disk by returning False
+                if not p.is_file():
+                    raise _disk_full_error(p)
+                nbytes += p.stat().st_size
+        _check_owner(root, run_id)
+        bop.write_json_atomic(_done_marker(tmp, shard.first), entries)
+    except OSError as exc:
+        if exc.errno in _DISK_FULL:
+            raise _disk_full_error(Path(exc.filename) if exc.filename else tmp, exc) from None
+        raise
+    rend = ctx._renderer
+    return ShardResult(shard, nbytes, time.perf_counter() - t0, os.getpid(), os.environ.get("LP_NUM_THREADS"),
+                       id(rend) if rend is not None else None)
+
+
+def finalize_scene(root: Path, split: str, scene_id: int, shards: list[Shard]) -> Path:
+    """Merge the shard markers of a scene into its JSON files and rename it into place."""
+    tmp = tmp_scene_dir(root, split, scene_id)
+    entries = {}
+    for sh in shards:
+        entries.update(bop.load_json(_done_marker(tmp, sh.first), keys_to_int=True))
+    for p in tmp.rglob("*.tmp"):               # an atomic write cut short by a kill
+        if p.is_file():
+            p.unlink()
+    try:
+        write_scene_json(tmp, dict(sorted(entries.items())))
+    except OSError as exc:
+        if exc.errno in _DISK_FULL:
+            raise _disk_full_error(tmp, exc) from None
+        raise
+    final = Path(root) / split / f"{scene_id:06d}"
+    os.replace(tmp, final)
+    _sweep_markers(final)
+    return final
+
+
+def _sweep_markers(scene: Path) -> None:
+    for p in scene.glob(".done_*.json"):
+        p.unlink()
+
+
+# ------------------------------------------------------------------------------------- dataset files
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+    out = {}
+    for name in ("innovcnn", "numpy", "trimesh", "pyrender", "opencv-python-headless", "PyOpenGL", "scipy"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_differences(old: dict, new: dict) -> list[str]:
+    """Dotted keys whose values differ between two resolved configs (run-only keys ignored)."""
+    a, b = _flatten(old), _flatten(new)
+    keys = sorted(set(a) | set(b))
+    return [k for k in keys if not any(k == r or k.startswith(r + ".") for r in RUN_ONLY_KEYS)
+            and a.get(k) != b.get(k)]
+
+
+def resolved_config(cfg: PipelineConfig) -> dict:
+    d = to_dict(cfg)
+    d["base_dir"] = cfg.base_dir
+    return d
+
+
+def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool) -> None:
+    """Check the output folder: empty, or ``overwrite`` (cleared), or ``resume`` with the same config."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise GenerationError(f"{out}: output path exists and is not a folder")
+    # a run killed right after it claimed the folder leaves only its run file (and maybe a temporary file)
+    if out.is_dir() and any(p.name not in (RUN_FILE, *_OWN_TMP) for p in out.iterdir()):
+        if overwrite:
+            shutil.rmtree(out)
+        elif resume:
+            meta = out / "dataset.yaml"
+            if not meta.is_file():
+                raise GenerationError(f"{out}: --resume given but the folder has no dataset.yaml")
+            old = yaml.safe_load(meta.read_text()) or {}
+            diff = config_differences(old.get("config", {}), resolved_config(cfg))
+            if diff:
+                raise GenerationError(f"{out}: --resume refused, the dataset was made with a different config; "
+                                      f"keys that differ: {', '.join(diff)}")
+        else:
+            raise GenerationError(f"{out}: output folder is not empty; pass --resume to continue it or "
+                                  f"--overwrite to replace it")
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def write_dataset_files(cfg: PipelineConfig, out: Path) -> None:
+    """dataset.yaml (first, so that a run killed at once can be resumed), camera.json, models/ (PLY +
+    models_info.json) and keypoints.json. Stray temporary files of a killed run are removed."""
+    from . import keypoints as kpmod
+    out = Path(out)
+    stray = [*(out / n for n in _OWN_TMP), out / "models" / "models_info.json.tmp",
+             *out.glob("models/obj_*.ply.*.tmp")]
+    for p in stray:
+        if p.is_file():
+            p.unlink()
+    meta = {"config": resolved_config(cfg), "seed": cfg.seed, "versions": _versions(),
+            "objects": {o.id: o.name or Path(o.mesh).stem for o in cfg.objects}}
+    tmp = out / "dataset.yaml.tmp"
+    tmp.write_text(yaml.safe_dump(meta, sort_keys=True))
+    os.replace(tmp, out / "dataset.yaml")
+    meshes = load_objects(cfg)
+    info, kps = {}, {}
+    for o in cfg.objects:
+        m = meshes[o.id]
+        meshmod.write_bop_ply(m, out / "models" / f"obj_{o.id:06d}.ply")
+        info[o.id] = meshmod.models_info_entry(m, o.symmetries_discrete, o.symmetries_continuous)
+        kps[o.id] = kpmod.keypoints_json(m.vertices, cfg.keypoints.num_fps, cfg.keypoints.include_center)
+    bop.write_json_atomic(out / "models" / "models_info.json", info)
+    bop.write_json_atomic(out / "keypoints.json", kps)
+    K = np.asarray(cfg.camera.K, np.float64)
+    bop.write_json_atomic(out / "camera.json", {"cx": K[0, 2], "cy": K[1, 2], "fx": K[0, 0], "fy": K[1, 1],
+                                                "depth_scale": 0.1, "width": cfg.camera.width,
+                                                "height": cfg.camera.height})
+
+
+# ------------------------------------------------------------------------------------------ driving
+
+
+def _scene_key(sh: Shard) -> tuple[str, int]:
+    return sh.split, sh.scene_id
+
+
+def _final_dir(root: Path, key: tuple[str, int]) -> Path:
+    return Path(root) / key[0] / f"{key[1]:06d}"
+
+
+def pending_shards(root: Path, shards: list[Shard]) -> list[Shard]:
+    """Shards not yet done: their scene is not finished and their marker is absent."""
+    todo = []
+    for sh in shards:
+        if _final_dir(root, _scene_key(sh)).is_dir():
+            continue
+        if _done_marker(tmp_scene_dir(root, sh.split, sh.scene_id), sh.first).is_file():
+            continue
+        todo.append(sh)
+    return todo
+
+
+def _check_disk(root: Path, bytes_per_image: float, images_left: int) -> None:
+    """GenerationError when the images still to write (at ``bytes_per_image``, plus 5 %) exceed the free
+    space of ``root``'s file system."""
+    need = bytes_per_image * images_left * _DISK_MARGIN
+    free = shutil.disk_usage(root).free
+    if need > free:
+        raise GenerationError(f"{root}: not enough disk space: about {_human(need)} still needed for "
+                              f"{images_left} images ({_human(bytes_per_image)} each, from the shards written), "
+                              f"{_human(free)} free; finished scenes are kept: free space and use --resume")
+
+
+def _lp_threads(cfg: PipelineConfig, n_jobs: int) -> int:
+    env = os.environ.get("LP_NUM_THREADS", "")
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    if cfg.generate.backend == "dask" and cfg.generate.scheduler:
+        return 0
+    return max(1, (os.cpu_count() or 1) // n_jobs)
+
+
+def _parallel(cfg: PipelineConfig, n_jobs: int, dask_timeout_s: float | None):
+    import joblib
+    if cfg.generate.backend == "dask":
+        from .cluster import dask_client
+        client = dask_client(cfg.generate.scheduler, n_workers=n_jobs, timeout_s=dask_timeout_s)
+        return client, joblib.parallel_config(backend="dask")
+    return None, joblib.parallel_config(backend="loky", n_jobs=n_jobs)
+
+
+def _close_client(client, own_cluster: bool) -> None:
+    cluster = getattr(client, "cluster", None) if own_cluster else None
+    client.close()
+    if cluster is not None:
+        cluster.close()
+
+
+@dataclass
+class _Progress:
+    """Parent-side bookkeeping of a run: images and bytes written, per split and per worker process."""
+    written: int = 0
+    nbytes: int = 0
+    counts: dict = field(default_factory=dict)
+    workers: dict = field(default_factory=dict)     # pid -> {"shards", "lp_num_threads", "renderers": set}
+
+    def add(self, r: ShardResult) -> None:
+        self.written += r.shard.count
+        self.nbytes += r.nbytes
+        self.counts[r.shard.split] = self.counts.get(r.shard.split, 0) + r.shard.count
+        w = self.workers.setdefault(r.pid, {"shards": 0, "lp_num_threads": r.lp_num_threads, "renderers": set()})
+        w["shards"] += 1
+        if r.renderer_id is not None:
+            w["renderers"].add(r.renderer_id)
+
+    def worker_summary(self) -> list:
+        return [{"pid": pid, "shards": w["shards"], "lp_num_threads": w["lp_num_threads"],
+                 "renderers": len(w["renderers"])} for pid, w in sorted(self.workers.items())]
+
+
+class _Job:
+    """One generate() call on a claimed folder: the shard plan, what is left, scene finalisation."""
+
+    def __init__(self, cfg: PipelineConfig, root: Path, objects: list[int] | None, run_id: str):
+        self.cfg, self.root, self.objects, self.run_id = cfg, root, objects, run_id
+        self.shards = plan_shards(cfg, objects)
+        self.by_scene: dict[tuple[str, int], list[Shard]] = {}
+        for sh in self.shards:
+            self.by_scene.setdefault(_scene_key(sh), []).append(sh)
+        self.todo = pending_shards(root, self.shards)
+        self.total = sum(sh.count for sh in self.shards)
+        self.pending = sum(sh.count for sh in self.todo)
+        self.skipped: dict[str, str] = {}
+        self._done: set = set()
+
+    def maybe_finalize(self, key: tuple[str, int]) -> None:
+        if key in self._done:
+            return
+        final = _final_dir(self.root, key)
+        if final.is_dir():
+            _sweep_markers(final)            # a kill between the rename and the marker clean-up
+            self._done.add(key)
+            return
+        tmp = tmp_scene_dir(self.root, *key)
+        if all(_done_marker(tmp, s.first).is_file() for s in self.by_scene[key]):
+            finalize_scene(self.root, key[0], key[1], self.by_scene[key])
+            self._done.add(key)
+
+    def defer_fusion_if_waiting(self) -> None:
+        """With ``objects`` a subset, fusion waits for the rendered split of every object."""
+        cfg = self.cfg
+        if not (self.objects and cfg.train_fuse.source == "train_render"
+                and any(sh.split == "train_fuse" for sh in self.todo)):
+            return
+        others = [o for o in _unfinished_render_objects(self.root, cfg) if o not in self.objects]
+        if others:
+            self.skipped["train_fuse"] = (f"the rendered split of object(s) {others} is not finished; run "
+                                          f"again with --resume once it is")
+            log.warning("train_fuse skipped: %s", self.skipped["train_fuse"])
+            self.todo = [sh for sh in self.todo if sh.split != "train_fuse"]
+
+    def execute(self, par_ctx, progress: bool) -> dict:
+        import joblib
+        from tqdm import tqdm
+
+        cfg, root = self.cfg, self.root
+        write_dataset_files(cfg, root)
+        for key in self.by_scene:            # scenes whose shards all finished before an interruption
+            self.maybe_finalize(key)
+        self.defer_fusion_if_waiting()
+        left = sum(sh.count for sh in self.todo)
+        n_jobs = max(1, cfg.generate.workers)
+        threads = _lp_threads(cfg, n_jobs)
+        t0 = time.perf_counter()
+        prog = _Progress()
+        phase_s: dict[str, float] = {}
+        bar = tqdm(total=left, unit="img", disable=not progress or not left, desc="generate", smoothing=0.1)
+        # fusion cuts out of the finished rendered split, so it runs as a second phase
+        phases = {"render": [sh for sh in self.todo if sh.split != "train_fuse"],
+                  "fuse": [sh for sh in self.todo if sh.split == "train_fuse"]}
+        try:
+            with par_ctx:
+                for name, phase in phases.items():
+                    if not phase:
+                        continue
+                    tp = time.perf_counter()
+                    jobs = (joblib.delayed(run_shard)(cfg, str(root), sh, threads, self.run_id) for sh in phase)
+                    runner = joblib.Parallel(n_jobs=n_jobs if cfg.generate.backend == "loky" else None,
+                                             return_as="generator_unordered")
+                    for res in runner(jobs):
+                        prog.add(res)
+                        bar.update(res.shard.count)
+                        self.maybe_finalize(_scene_key(res.shard))
+                        _check_disk(root, prog.nbytes / max(prog.written, 1), left - prog.written)
+                    phase_s[name] = round(time.perf_counter() - tp, 2)
+        finally:
+            bar.close()
+        secs = time.perf_counter() - t0
+        rate = round(prog.written / secs, 2) if secs > 0 and prog.written else 0.0
+        summary = {"images": prog.counts, "written": prog.written, "already_done": self.total - self.pending,
+                   "seconds": round(secs, 2), "images_per_s": rate, "out": str(root), "phase_seconds": phase_s,
+                   "skipped": self.skipped, "workers": prog.worker_summary()}
+        log.info("generated %d images (%s) in %.1f s, %.1f images/s; %d already done%s", prog.written,
+                 ", ".join(f"{k}: {v}" for k, v in prog.counts.items()) or "none", secs, rate,
+                 summary["already_done"], "".join(f"; {k} skipped" for k in self.skipped))
+        return summary
+
+
+def _unfinished_render_objects(root: Path, cfg: PipelineConfig) -> list[int]:
+    all_render = [sh for sh in plan_shards(cfg) if sh.split == "train_render"]
+    return sorted({sh.obj_id for sh in all_render if not _final_dir(root, _scene_key(sh)).is_dir()})
+
+
+def generate(cfg: PipelineConfig, out: str | Path | None = None, objects: list[int] | None = None,
+             resume: bool = False, overwrite: bool = False, progress: bool = True,
+             dask_timeout_s: float | None = None) -> dict:
+    """Generate the dataset of ``cfg`` into ``out`` (default ``cfg.output``).
+
+    ``objects``: ids whose rendered split is made (default all). ``dask_timeout_s``: how long a dask
+    scheduler may take to answer (default: env DATAGEN_DASK_TIMEOUT_S, else 20 s).
+
+    Returns a summary: {"images": {split: n written}, "written": n, "already_done": n, "seconds": s,
+    "images_per_s": r, "out": path, "phase_seconds": {...}, "skipped": {split: reason}, "workers":
+    [{"pid", "shards", "lp_num_threads", "renderers"}, ...]}."""
+    root = Path(out or cfg.output)
+    known = {o.id for o in cfg.objects}
+    if objects:
+        bad = [o for o in objects if o not in known]
+        if bad:
+            raise ConfigError(f"--objects: unknown object id(s) {bad}; the pipeline has {sorted(known)}")
+        objects = sorted(set(objects))
+    if cfg.train_fuse.count and "train_fuse" not in FRAME_MAKERS():
+        raise ConfigError("train_fuse.count > 0 but this build has no fusion module (datagen.compose)")
+    cfg = dataclasses.replace(cfg, output=str(root))   # workers find the dataset root through cfg.output
+    get_context(cfg)               # meshes, samplers, backgrounds: bad input fails before anything is written
+    if root.is_dir():
+        _refuse_if_in_use(root)
+    prepare_output(cfg, root, resume, overwrite)
+    run_id = _claim_run(root)
+    client = None
+    try:
+        job = _Job(cfg, root, objects, run_id)
+        # connect (or start the LocalCluster) before writing anything: an unreachable scheduler fails at once
+        client, par_ctx = (_parallel(cfg, max(1, cfg.generate.workers), dask_timeout_s) if job.todo
+                           else (None, contextlib.nullcontext()))
+        return job.execute(par_ctx, progress)
+    except OSError as exc:
+        if exc.errno in _DISK_FULL:
+            raise _disk_full_error(Path(exc.filename) if exc.filename else root, exc) from None
+        raise
+    finally:
+        if client is not None:
+            _close_client(client, own_cluster=cfg.generate.scheduler is None)
+        _release_run(root, run_id)
