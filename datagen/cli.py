@@ -81,7 +81,8 @@ def cmd_keypoints(args) -> int:
 def load_config_with_flags(args):
     from .config import load_pipeline, override, validate
     cfg = load_pipeline(args.pipeline)
-    override(cfg, **{"output": getattr(args, "out", None), "seed": getattr(args, "seed", None),
+    out = getattr(args, "out", None)
+    override(cfg, **{"output": str(Path(out).resolve()) if out else None, "seed": getattr(args, "seed", None),
                      "train_render.count": getattr(args, "rendered", None),
                      "train_fuse.count": getattr(args, "fused", None), "test.count": getattr(args, "test", None),
                      "generate.workers": getattr(args, "workers", None),
@@ -96,7 +97,7 @@ def cmd_generate(args) -> int:
     from .generate import generate
     cfg = load_config_with_flags(args)
     summary = generate(cfg, out=cfg.output, objects=args.objects, resume=args.resume, overwrite=args.overwrite,
-                       progress=not args.quiet)
+                       progress=not args.quiet, dask_timeout_s=args.scheduler_timeout)
     print(json.dumps(summary))
     return 0
 
@@ -151,6 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--workers", type=int, default=None)
     g.add_argument("--backend", choices=["loky", "dask"], default=None)
     g.add_argument("--scheduler", default=None, help="dask scheduler address (default: a LocalCluster)")
+    g.add_argument("--scheduler-timeout", type=float, default=None,
+                   help="seconds to wait for the dask scheduler (default 20, or env DATAGEN_DASK_TIMEOUT_S)")
     g.add_argument("--platform", choices=["egl", "osmesa"], default=None, help="OpenGL platform")
     g.add_argument("--seed", type=int, default=None)
     g.add_argument("--resume", action="store_true", help="continue an interrupted run")

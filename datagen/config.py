@@ -80,7 +80,7 @@ class RenderConfig:
     platform: Optional[str] = None     # egl | osmesa; unset: env DATAGEN_GL_PLATFORM, else egl
     msaa: bool = False
     edge_blend_px: float = 1.0         # gaussian sigma of the alpha edge when pasting on a background
-    recreate_every: int = 0            # 0: never; OSMesa default 300 (see render.py)
+    recreate_every: Optional[int] = None  # GL context recreated every N colour frames; None: backend default, 0: never
     lighting: LightingConfig = field(default_factory=LightingConfig)
     material: MaterialConfig = field(default_factory=MaterialConfig)
 
@@ -265,6 +265,7 @@ def load_pipeline(path: str | Path) -> PipelineConfig:
     path = Path(path)
     cfg = from_dict(PipelineConfig, load_yaml(path), str(path))
     cfg.base_dir = str(path.resolve().parent)
+    cfg.output = str(resolve_path(cfg, cfg.output))   # relative to the pipeline file, like every path in it
     validate(cfg, str(path))
     return cfg
 

@@ -94,7 +94,7 @@ class GenContext:
         from . import render
         r = self.cfg.render
         rend = render.get_renderer(self.cfg.camera.width, self.cfg.camera.height, platform=r.platform,
-                                   msaa=r.msaa, recreate_every=r.recreate_every or None)
+                                   msaa=r.msaa, recreate_every=r.recreate_every)
         if rend is not self._renderer or getattr(rend, "_datagen_owner", None) is not self:
             for oid, m in self.meshes.items():       # (re)bind: another context may have replaced these ids
                 rend.add_object(oid, m.render)

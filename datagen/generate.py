@@ -64,7 +64,9 @@ __all__ = ["Shard", "ShardResult", "plan_shards", "generate", "GenerationError",
 
 SPLIT_CODES = {"train_render": 1, "train_fuse": 2, "test": 3}
 PER_OBJECT_SPLITS = ("train_render",)
-RUN_ONLY_KEYS = ("generate.workers", "generate.backend", "generate.scheduler", "output")
+# keys that do not change a byte of the dataset: how it is run, and innovcnn's sections
+RUN_ONLY_KEYS = ("generate.workers", "generate.backend", "generate.scheduler", "output", "render.recreate_every",
+                 "pvnet", "innov", "evaluate", "ablation")
 RUN_FILE = ".datagen_run.json"
 # temporary names of the dataset-level files (atomic writes cut short by a kill)
 _OWN_TMP = ("dataset.yaml.tmp", "camera.json.tmp", "keypoints.json.tmp", RUN_FILE + ".tmp")

@@ -6,6 +6,7 @@ returns the JSON entries; :func:`write_scene_json` writes a scene's (or shard's)
 
 from __future__ import annotations
 
+import errno
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,6 +50,12 @@ def project_points(pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray)
     return uvw[:, :2] / uvw[:, 2:3]
 
 
+def _imwrite(path: Path, img: np.ndarray, params=_PNG_FAST) -> None:
+    """cv2.imwrite that raises (OpenCV returns False, e.g. on a full disk)."""
+    if not cv2.imwrite(str(path), img, params):   # OpenCV's only sign of a full disk
+        raise OSError(errno.ENOSPC, "No space left on device (cv2.imwrite failed)", str(path))
+
+
 def _bbox(mask: np.ndarray) -> list:
     ys, xs = np.nonzero(mask)
     if xs.size == 0:
@@ -82,11 +89,11 @@ def write_frame(scene: Path, im_id: int, frame: Frame, jpeg_quality: int = 95) -
     if frame.depth is not None:
         depth_scale = 0.1 if float(frame.depth.max(initial=0.0)) < 6553.0 else 1.0
         d = np.round(frame.depth / depth_scale)
-        cv2.imwrite(str(bop.depth_path(scene, im_id)), np.clip(d, 0, 65535).astype(np.uint16), _PNG_FAST)
+        _imwrite(bop.depth_path(scene, im_id), np.clip(d, 0, 65535).astype(np.uint16))
     gts, infos, kpts = [], [], []
     for j, inst in enumerate(frame.instances):
-        cv2.imwrite(str(bop.mask_path(scene, im_id, j)), inst.mask.astype(np.uint8) * 255, _PNG_FAST)
-        cv2.imwrite(str(bop.mask_visib_path(scene, im_id, j)), inst.mask_visib.astype(np.uint8) * 255, _PNG_FAST)
+        _imwrite(bop.mask_path(scene, im_id, j), inst.mask.astype(np.uint8) * 255)
+        _imwrite(bop.mask_visib_path(scene, im_id, j), inst.mask_visib.astype(np.uint8) * 255)
         gts.append(bop.gt_entry(inst.R_m2c, inst.t_m2c, inst.obj_id))
         infos.append(gt_info_entry(inst, frame.depth))
         kpts.append({"obj_id": int(inst.obj_id),

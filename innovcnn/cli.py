@@ -29,7 +29,7 @@ def _load(args):
     from datagen.config import load_pipeline, override
     cfg = load_pipeline(args.pipeline)
     if getattr(args, "data", None):
-        override(cfg, output=str(args.data))
+        override(cfg, output=str(Path(args.data).resolve()))
     return cfg
 
 
