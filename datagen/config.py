@@ -10,6 +10,7 @@ which innovcnn parses with the same :func:`from_dict`; datagen keeps them as pla
 from __future__ import annotations
 
 import dataclasses
+import os
 import types
 import typing
 from dataclasses import dataclass, field
@@ -316,7 +317,7 @@ def resolve_path(cfg: PipelineConfig, p: str | None) -> Path | None:
     if p is None:
         return None
     q = Path(p).expanduser()
-    return q if q.is_absolute() else Path(cfg.base_dir) / q
+    return Path(os.path.normpath(q if q.is_absolute() else Path(cfg.base_dir) / q))
 
 
 def override(cfg, **flags):

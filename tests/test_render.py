@@ -308,6 +308,11 @@ for _ in range(5):   # crosses two context recreations
     masks.append(out.masks[0]); colors.append(out.color)
 np.savez(spec["out"], masks=np.stack(masks), colors=np.stack(colors), depth=out.depth)
 print(render.RENDERERS[r.platform].default_recreate_every)
+r2 = render.get_renderer(spec["w"], spec["h"], recreate_every=0)
+r2.add_object(1, mesh)
+for _ in range(12):   # pyrender's own cache misses on OSMesa: one new shader program per pass
+    r2.render([(1, np.array(spec["R"]), np.array(spec["t"]))], np.array(spec["K"]))
+print("programs", len(r2._gl._program_cache._program_cache))
 """
 
 
@@ -325,7 +330,8 @@ def test_osmesa_in_subprocess_matches_egl(renderer, tmp_path):
     proc = subprocess.run([sys.executable, "-c", _OSMESA_SCRIPT, str(tmp_path / "spec.json")], env=env,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stdout.split()[-1] == "300"
+    assert proc.stdout.split()[-3] == "300"
+    assert int(proc.stdout.split()[-1]) <= 4          # shader programs are reused, not one per frame
     res = np.load(tmp_path / "out.npz")
     egl = renderer.render([(1, R, t)], K_LM)
     for m in res["masks"]:
