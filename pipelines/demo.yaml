@@ -17,7 +17,7 @@ render: {msaa: false}
 poses:
   sampler: sphere
   elevation_deg: [-30.0, 90.0]
-  distance_mm: [500.0, 900.0]
+  distance_mm: [350.0, 650.0]       # closer than LINEMOD, so that objects cover pixels at 64x80
   min_visible_fraction: 0.8
 backgrounds: {source: procedural}
 train_render: {count: 600}
@@ -27,7 +27,7 @@ generate: {workers: 2, scene_size: 200, shard_size: 50}
 # training at 64x80 with half-width nets (a CPU budget); the paper: 120x160, full width, batch 64, 50 epochs
 pvnet:
   epochs: 100
-  max_steps: 600
+  max_steps: 800
   batch_size: 16
   lr: 0.001
   height: 64

@@ -47,7 +47,7 @@ stamp="$VENV/.installed-$(cat pyproject.toml | sha1sum | cut -c1-12)-$EXTRAS"
 if [ ! -e "$stamp" ]; then
   $PIP install -q -e ".[${EXTRAS}]"
   # pyrender pins PyOpenGL 3.1.0, which cannot load OSMesa; >= 3.1.4 works for EGL and OSMesa alike.
-  $PIP install -q "PyOpenGL>=3.1.4,<3.2"
+  $PIP install -q "PyOpenGL>=3.1.4,<3.2" 2>&1 | { grep -v -e "dependency resolver" -e "requires PyOpenGL==3.1.0" || true; }
   touch "$stamp"
 fi
 echo "setup: ready ($VENV)"

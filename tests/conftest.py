@@ -8,6 +8,9 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
 os.environ.setdefault("LP_NUM_THREADS", "2")
+# One GL platform per process: tests that import pyrender directly (mesh and asset checks) must not fix
+# PyOpenGL's platform before datagen.render starts its context.
+os.environ.setdefault("PYOPENGL_PLATFORM", os.environ.get("DATAGEN_GL_PLATFORM", "egl"))
 
 
 @pytest.fixture(scope="session")
