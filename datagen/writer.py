@@ -56,6 +56,13 @@ def _imwrite(path: Path, img: np.ndarray, params=_PNG_FAST) -> None:
         raise OSError(errno.ENOSPC, "No space left on device (cv2.imwrite failed)", str(path))
 
 
+def _encode_png(img: np.ndarray, path: Path) -> bytes:
+    ok, buf = cv2.imencode(".png", img, _PNG_FAST)
+    if not ok:
+        raise RuntimeError(f"PNG encoding failed for {path}")
+    return buf.tobytes()
+
+
 def _bbox(mask: np.ndarray) -> list:
     ys, xs = np.nonzero(mask)
     if xs.size == 0:
@@ -92,8 +99,11 @@ def write_frame(scene: Path, im_id: int, frame: Frame, jpeg_quality: int = 95) -
         _imwrite(bop.depth_path(scene, im_id), np.clip(d, 0, 65535).astype(np.uint16))
     gts, infos, kpts = [], [], []
     for j, inst in enumerate(frame.instances):
-        _imwrite(bop.mask_path(scene, im_id, j), inst.mask.astype(np.uint8) * 255)
-        _imwrite(bop.mask_visib_path(scene, im_id, j), inst.mask_visib.astype(np.uint8) * 255)
+        full = _encode_png(inst.mask.astype(np.uint8) * 255, bop.mask_path(scene, im_id, j))
+        same = np.array_equal(inst.mask, inst.mask_visib)          # unoccluded: encode once
+        bop.mask_path(scene, im_id, j).write_bytes(full)
+        bop.mask_visib_path(scene, im_id, j).write_bytes(
+            full if same else _encode_png(inst.mask_visib.astype(np.uint8) * 255, bop.mask_visib_path(scene, im_id, j)))
         gts.append(bop.gt_entry(inst.R_m2c, inst.t_m2c, inst.obj_id))
         infos.append(gt_info_entry(inst, frame.depth))
         kpts.append({"obj_id": int(inst.obj_id),

@@ -275,14 +275,14 @@ def test_disk_full_stops_with_clear_error_and_resumes(reference, work, monkeypat
         real, n = writer.cv2.imwrite, []
 
         def failing(path, img, *a):
-            if "mask_visib" in str(path):
+            if "/depth/" in str(path):
                 n.append(path)
                 if len(n) >= 18:
                     return False
             return real(path, img, *a)
 
         monkeypatch.setattr(writer.cv2, "imwrite", failing)
-        where = r"\.001001\.tmp/mask_visib/000007_000000\.png"
+        where = r"\.001001\.tmp/depth/000007\.png"
     with pytest.raises(GenerationError, match=f"disk full while writing .*{where}.* free: .*--resume"):
         generate(cfg, out=root, progress=False)
     monkeypatch.undo()
