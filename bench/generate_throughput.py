@@ -93,7 +93,8 @@ def main() -> None:
             rows = []
             for w in (1, 2):
                 r = job(cfg, 400, 400, w, obj, tmp / f"w{w}")
-                rows.append((w, 400 / r["phase_seconds"]["render"], 400 / r["phase_seconds"]["fuse"]))
+                rows.append((w, r["images"]["train_render"] / r["phase_seconds"]["render"],
+                             r["images"]["train_fuse"] / r["phase_seconds"]["fuse"]))
             print("| workers | rendered images/s | fused images/s |\n|---|---|---|")
             for w, a, b in rows:
                 print(f"| {w} | {a:.1f} | {b:.1f} |")
