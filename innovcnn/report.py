@@ -76,6 +76,15 @@ def markdown_tables(summaries: list, names: dict | None = None) -> str:
             avg_i = float(np.mean([s["innov"][metric] for s in summaries]))
             row += f" {_fmt(avg_i)} | {_fmt(avg_i - avg_p)} |"
         lines += [row, ""]
+    if has_innov:
+        lines += ["### State Distance (mean over PVNet's predicted mask; lower is better)", "",
+                  "| Object | PVNet X(0) | after refinement | change |", "|---|---|---|---|"]
+        for s in summaries:
+            label = names.get(s["obj_id"], str(s["obj_id"]))
+            a, b = s["pvnet"]["sd"], s["innov"]["sd"]
+            change = f"{100.0 * (b - a) / a:+.1f}%" if a and b is not None else "-"
+            lines.append(f"| {label} | {_fmt(a)} | {_fmt(b)} | {change} |")
+        lines.append("")
     lines.append("\\* symmetric object, scored with ADD-S.")
     return "\n".join(lines) + "\n"
 

@@ -69,6 +69,7 @@ def test_report_files(trained, tmp_path):
     rep = write_report([res], tmp_path, {"note": "test"}, names={1: "box"})
     md = (tmp_path / "report.md").read_text()
     assert "| box | " in md and "PVNet + Innovation" in md and "**Average**" in md and "2D projection" in md
+    assert "State Distance" in md
     js = json.loads((tmp_path / "results.json").read_text())
     s = js["objects"][0]
     assert s["improvement"]["add_s"] == pytest.approx(s["innov"]["add_s"] - s["pvnet"]["add_s"])
