@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from innovcnn.losses import innovation_loss, pvnet_loss  # noqa: E402
 from innovcnn.nets.innovation import InnovationCNN  # noqa: E402
 from innovcnn.nets.pvnet import PVNet  # noqa: E402
+from innovcnn.train import backward_step  # noqa: E402
 
 
 def sync(dev):
@@ -69,13 +70,7 @@ def main():
                 else:
                     loss = innovation_loss(out["innov"].float(), out["state_rec"].float(), field, field, mask)[0]
                 opt.zero_grad(set_to_none=True)
-                if scaler:
-                    scaler.scale(loss).backward()
-                    scaler.step(opt)
-                    scaler.update()
-                else:
-                    loss.backward()
-                    opt.step()
+                backward_step(loss, opt, scaler)
             print(f"| {kind} | {B} | {time_steps(step, args.steps, dev):.0f} |", flush=True)
 
 

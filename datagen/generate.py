@@ -59,7 +59,7 @@ from .writer import make_scene_dirs, write_frame, write_scene_json
 log = logging.getLogger(__name__)
 
 __all__ = ["Shard", "ShardResult", "plan_shards", "generate", "GenerationError", "SPLIT_CODES", "image_rng",
-           "FRAME_MAKERS", "prepare_output", "write_dataset_files", "run_shard", "finalize_scene",
+           "frame_makers", "prepare_output", "write_dataset_files", "run_shard", "finalize_scene",
            "pending_shards", "tmp_scene_dir", "config_differences", "RUN_FILE", "RUN_ONLY_KEYS"]
 
 SPLIT_CODES = {"train_render": 1, "train_fuse": 2, "test": 3}
@@ -83,18 +83,10 @@ def image_rng(seed: int, obj_id: int, split: str, index: int) -> np.random.Gener
     return np.random.default_rng([int(seed), int(obj_id), SPLIT_CODES[split], int(index)])
 
 
-def _frame_makers():
-    from . import scenes
-    makers = {"train_render": scenes.rendered_frame, "test": scenes.test_frame}
-    try:
-        from . import compose
-        makers["train_fuse"] = compose.fused_frame
-    except ImportError:  # fusion module not present in this build
-        pass
-    return makers
-
-
-FRAME_MAKERS = _frame_makers
+def frame_makers() -> dict:
+    """{split: function making one frame}; imported on first use (they pull in the renderer)."""
+    from . import compose, scenes
+    return {"train_render": scenes.rendered_frame, "test": scenes.test_frame, "train_fuse": compose.fused_frame}
 
 
 def _human(nbytes: float) -> str:
@@ -258,7 +250,7 @@ def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
         ctx.cache[DATASET_ROOT_KEY] = str(root)   # the context is shared by configs differing in output only
     except ImportError:
         pass
-    maker = FRAME_MAKERS()[shard.split]
+    maker = frame_makers()[shard.split]
     tmp = tmp_scene_dir(root, shard.split, shard.scene_id)
     entries = {}
     nbytes = 0
@@ -596,8 +588,6 @@ def generate(cfg: PipelineConfig, out: str | Path | None = None, objects: list[i
         if bad:
             raise ConfigError(f"--objects: unknown object id(s) {bad}; the pipeline has {sorted(known)}")
         objects = sorted(set(objects))
-    if cfg.train_fuse.count and "train_fuse" not in FRAME_MAKERS():
-        raise ConfigError("train_fuse.count > 0 but this build has no fusion module (datagen.compose)")
     cfg = dataclasses.replace(cfg, output=str(root))   # workers find the dataset root through cfg.output
     get_context(cfg)               # meshes, samplers, backgrounds: bad input fails before anything is written
     if root.is_dir():

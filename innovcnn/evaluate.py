@@ -82,10 +82,8 @@ def pose_from_field(mask: torch.Tensor, X: torch.Tensor, kpts_3d: np.ndarray, K_
     for b in range(mask.shape[0]):
         res = {"R": None, "t": None, "kpts_2d": kpts[b], "reason": reasons[b]}
         if reasons[b] is None:
-            ok = np.isfinite(kpts[b]).all(1) & np.isfinite(cov[b]).all((1, 2))
-            try:
-                R, t = solve_pnp(kpts_3d[ok], kpts[b][ok], K_list[b],
-                                 cov=cov[b][ok] if ev.pnp == "uncertainty" else None,
+            try:        # solve_pnp leaves out keypoints that voting could not place (NaN)
+                R, t = solve_pnp(kpts_3d, kpts[b], K_list[b], cov=cov[b] if ev.pnp == "uncertainty" else None,
                                  method=ev.pnp)
                 res["R"], res["t"] = R, t
             except PnPError as exc:

@@ -40,7 +40,7 @@ from .nets.pvnet import PVNet
 log = logging.getLogger(__name__)
 
 __all__ = ["TrainError", "resolve_device", "save_checkpoint", "load_checkpoint", "build_model", "train",
-           "run_dir", "pvnet_initial_state", "innov_step"]
+           "run_dir", "pvnet_initial_state", "innov_step", "backward_step"]
 
 CKPT_VERSION = 1
 
@@ -149,7 +149,7 @@ def innov_step(net, optimizer, img, X0, Xgt, mask, tc: InnovTrainConfig, scaler=
                                       out["state_rec"].float(), X, Xgt, mask, gamma=tc.gamma)
         if tc.backprop == "each":
             optimizer.zero_grad(set_to_none=True)
-            _backward(loss, optimizer, scaler)
+            backward_step(loss, optimizer, scaler)
             steps += 1
         else:
             total = loss if total is None else total + loss
@@ -158,12 +158,13 @@ def innov_step(net, optimizer, img, X0, Xgt, mask, tc: InnovTrainConfig, scaler=
         X = (X - tc.alpha * step_dir) * m
     if tc.backprop == "end":
         optimizer.zero_grad(set_to_none=True)
-        _backward(total / tc.T, optimizer, scaler)
+        backward_step(total / tc.T, optimizer, scaler)
         steps += 1
     return losses, steps
 
 
-def _backward(loss, optimizer, scaler):
+def backward_step(loss, optimizer, scaler=None):
+    """loss.backward() and an optimiser step, through the AMP grad scaler when there is one."""
     if scaler is not None:
         scaler.scale(loss).backward()
         scaler.step(optimizer)
@@ -363,7 +364,7 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                         out_ = model(b["img"])
                     loss, parts = pvnet_loss({k: v.float() for k, v in out_.items()}, b["mask"], b["vertex"])
                     optimizer.zero_grad(set_to_none=True)
-                    _backward(loss, optimizer, scaler)
+                    backward_step(loss, optimizer, scaler)
                     rec = {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in parts.items()}}
                     n_steps = 1
                 else:
