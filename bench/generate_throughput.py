@@ -3,8 +3,9 @@
     python bench/generate_throughput.py [--pipeline pipelines/demo.yaml] [--images 600] [--workers 2]
     python bench/generate_throughput.py --full      # the default per-object job: 10,000 rendered + 10,000 fused
 
-Prints rendered images/s of `datagen generate` (the library call behind it), the rate of a bare loop in the
-same run (render + JPEG encode only, same mesh, same worker count, through the same loky workers), their
+Prints rendered images/s of `datagen generate` (the library call behind it; the second of two equal runs,
+so worker start-up is not counted, as in a long job; the first run's rate is printed too), the rate of a bare
+loop in the same run (render + JPEG encode only, same mesh, same worker count, through the same loky workers), their
 ratio, and fused images/s. --full also prints a table for 1 and 2 workers on a smaller job.
 """
 
@@ -78,12 +79,16 @@ def main() -> None:
     try:
         print(f"pipeline {args.pipeline}, {cfg.camera.width}x{cfg.camera.height}, object {obj}, "
               f"{args.workers} workers, {os.cpu_count()} cores")
-        job(cfg, 40, 0, args.workers, obj, tmp / "warm")          # warm caches and the loky pool
+        # the first run starts the loky workers and builds each worker's context (meshes, keypoints, renderer
+        # objects, background pool); the second, same settings into another folder, is the steady state of a
+        # long job
+        cold = job(cfg, args.images, 0, args.workers, obj, tmp / "cold")
         s = job(cfg, args.images, 0, args.workers, obj, tmp / "render")
         gen_rate = args.images / s["phase_seconds"]["render"]
         bare = bare_loop(cfg, obj, args.images, args.workers)
         print(f"datagen generate, rendered split: {gen_rate:.1f} images/s (all files written; "
-              f"{s['seconds']:.1f} s wall for {args.images} images incl. start-up)")
+              f"{s['seconds']:.1f} s wall for {args.images} images; the first run, with worker start-up, "
+              f"{args.images / cold['seconds']:.1f} images/s over {cold['seconds']:.1f} s)")
         print(f"bare loop (render + JPEG encode): {bare:.1f} images/s")
         print(f"ratio generate / bare: {gen_rate / bare:.2f}")
         f = job(cfg, max(40, args.fused // 4), args.fused, args.workers, obj, tmp / "fuse")

@@ -190,18 +190,33 @@ class FolderBackgrounds:
 class ProceduralBackgrounds:
     """Procedural clutter, the embedded default: no files needed.
 
-    Each image mixes, at quarter resolution, multi-octave value noise (random colours per octave) with a linear
-    gradient and, often, a stripe or checker pattern in a random region; then upscales to W x H, draws 4..24
-    random shapes (rectangles, circles, ellipses, lines, polygons; filled or outlined; random colours) and
-    blurs slightly. Deterministic given ``rng``; about 2 ms for 640x480.
+    :meth:`make` builds an image from scratch: at quarter resolution, multi-octave value noise (random colours
+    per octave) mixed with a linear gradient and, often, a stripe or checker pattern in a random region; then
+    upscaled to W x H, 4..24 random shapes drawn on it (rectangles, circles, ellipses, lines, polygons; filled
+    or outlined; random colours) and blurred slightly (about 2.5 ms for 640x480).
+
+    With ``pool`` > 0 (the default), :meth:`sample` works like a folder of ``pool`` such images made at 1.25
+    times the output size: it draws one, takes a W x H window of it at a random place, maps its colours by
+    a random saturation, gain and offset per channel, flips it half the time and draws 0..6 fresh shapes on it
+    (about 0.5 ms). Pool image ``i`` is made from the seed ``(seed..., i)`` alone, on first use, so every process holds
+    the same pool and the output depends only on ``rng`` and ``seed``. ``pool=0``: every sample is a
+    :meth:`make`.
     """
 
-    def __init__(self, width: int, height: int):
+    BASE_SCALE = 1.25           # pool images are this much larger than the output: room for the window
+
+    def __init__(self, width: int, height: int, seed: int | tuple = 0, pool: int = 64):
         self.width, self.height = _check_size(width, height)
+        if int(pool) < 0:
+            raise BackgroundError(f"procedural pool size must be >= 0, got {pool}")
+        self.pool = int(pool)
+        self.seed = tuple(int(v) for v in np.atleast_1d(seed))
         self.lw = max(2, math.ceil(self.width / 4))
         self.lh = max(2, math.ceil(self.height / 4))
         yy, xx = np.mgrid[0:self.lh, 0:self.lw].astype(np.float32)
         self._xx, self._yy = xx / self.lw, yy / self.lh       # [0, 1) coordinates of the low-res grid
+        self._bases: dict[int, np.ndarray] = {}
+        self._base_maker: ProceduralBackgrounds | None = None
 
     def _noise(self, rng: np.random.Generator) -> np.ndarray:
         """(lh, lw, 3) float32 in about [0, 1]: value noise, octaves of doubling frequency, weight x persistence.
@@ -249,10 +264,11 @@ class ProceduralBackgrounds:
         v = (-math.sin(a) * inv_period) * self._xx + (math.cos(a) * inv_period) * self._yy
         return ((np.floor(u) + np.floor(v)) % 2).astype(np.float32)
 
-    def _shapes(self, img: np.ndarray, rng: np.random.Generator) -> None:
-        W, H = self.width, self.height
+    def _shapes(self, img: np.ndarray, rng: np.random.Generator, lo: int = 4, hi: int = 25) -> None:
+        """Draw lo..hi-1 random shapes on ``img`` (H, W, 3) uint8 in place."""
+        H, W = img.shape[:2]
         scale = max(W, H)
-        for _ in range(int(rng.integers(4, 25))):
+        for _ in range(int(rng.integers(lo, hi))):
             colour = tuple(int(c) for c in rng.integers(0, 256, 3))
             filled = rng.random() < 0.6
             thick = -1 if filled else int(rng.integers(1, max(2, scale // 80)))
@@ -280,8 +296,8 @@ class ProceduralBackgrounds:
                 else:
                     cv2.polylines(img, [pts], True, colour, thick, cv2.LINE_AA)
 
-    def sample(self, rng: np.random.Generator) -> np.ndarray:
-        """(H, W, 3) uint8 RGB background."""
+    def make(self, rng: np.random.Generator) -> np.ndarray:
+        """(H, W, 3) uint8 RGB background made from scratch."""
         low = self._noise(rng)
         g = float(rng.uniform(0.0, 0.8))
         low = (1.0 - g) * low + g * self._gradient(rng)
@@ -306,17 +322,47 @@ class ProceduralBackgrounds:
         img = cv2.GaussianBlur(img, (3, 3), float(rng.uniform(0.3, 1.0)))
         return img
 
+    def _base(self, i: int) -> np.ndarray:
+        """Pool image ``i``: (ceil(1.25 H), ceil(1.25 W), 3) uint8, made from the seed (seed..., i)."""
+        img = self._bases.get(i)
+        if img is None:
+            if self._base_maker is None:
+                self._base_maker = ProceduralBackgrounds(math.ceil(self.width * self.BASE_SCALE),
+                                                         math.ceil(self.height * self.BASE_SCALE), pool=0)
+            img = self._bases[i] = self._base_maker.make(np.random.default_rng([*self.seed, i]))
+        return img
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        """(H, W, 3) uint8 RGB background."""
+        if not self.pool:
+            return self.make(rng)
+        base = self._base(int(rng.integers(self.pool)))
+        y0 = int(rng.integers(0, base.shape[0] - self.height + 1))
+        x0 = int(rng.integers(0, base.shape[1] - self.width + 1))
+        sat = rng.uniform(0.4, 1.6)                               # saturation about the luminance
+        mix = sat * np.eye(3) + (1.0 - sat) * np.array([[0.299, 0.587, 0.114]])
+        M = np.empty((3, 4), np.float32)
+        M[:, :3] = rng.uniform(0.6, 1.4, 3)[:, None] * mix          # then a gain per channel
+        M[:, 3] = rng.uniform(-40.0, 40.0, 3)                       # and an offset
+        img = cv2.transform(base[y0:y0 + self.height, x0:x0 + self.width], M)
+        if rng.random() < 0.5:
+            img = cv2.flip(img, int(rng.integers(-1, 2)))      # left-right, up-down or both
+        self._shapes(img, rng, 0, 7)
+        return img
+
 
 # ------------------------------------------------------------------------------------------------ choice
 
 
-def background_source(spec: str, width: int, height: int, base_dir: str | Path = ".", **kwargs):
-    """'procedural' -> :class:`ProceduralBackgrounds`; anything else is a folder (relative to ``base_dir``,
-    the pipeline file's folder) -> :class:`FolderBackgrounds` (``kwargs`` go to it)."""
+def background_source(spec: str, width: int, height: int, base_dir: str | Path = ".", seed: int | tuple = 0,
+                      procedural_pool: int = 64, **kwargs):
+    """'procedural' -> :class:`ProceduralBackgrounds` (with ``seed`` and ``procedural_pool``); anything else is
+    a folder (relative to ``base_dir``, the pipeline file's folder) -> :class:`FolderBackgrounds` (``kwargs``
+    go to it)."""
     if not isinstance(spec, str) or not spec.strip():
         raise BackgroundError(f"background source must be 'procedural' or a folder path, got {spec!r}")
     if spec.strip().lower() == "procedural":
-        return ProceduralBackgrounds(width, height)
+        return ProceduralBackgrounds(width, height, seed=seed, pool=procedural_pool)
     path = Path(spec).expanduser()
     if not path.is_absolute():
         path = Path(base_dir) / path

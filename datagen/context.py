@@ -56,20 +56,27 @@ def _hull_points(vertices: np.ndarray) -> np.ndarray:
 
 def background_sources(cfg: PipelineConfig) -> tuple:
     """(training source, test source). Without ``backgrounds.test_source``, a photo folder is split: every
-    10th file (sorted order) is kept for the test split only; procedural backgrounds are kept apart by the
-    seeds (the split is part of every image's seed)."""
+    10th file (sorted order) is kept for the test split only; procedural backgrounds are kept apart by their
+    seeds (pool seed (seed, 0) for training, (seed, 1) for the test split; and the split is part of every
+    image's seed)."""
     W, H = cfg.camera.width, cfg.camera.height
-    train_bg = bgmod.background_source(cfg.backgrounds.source, W, H, base_dir=cfg.base_dir)
-    if cfg.backgrounds.test_source:
-        return train_bg, bgmod.background_source(cfg.backgrounds.test_source, W, H, base_dir=cfg.base_dir)
+    b = cfg.backgrounds
+
+    def source(spec: str, stream: int):
+        return bgmod.background_source(spec, W, H, base_dir=cfg.base_dir, seed=(cfg.seed, stream),
+                                       procedural_pool=b.procedural_pool)
+
+    train_bg = source(b.source, 0)
+    if b.test_source:
+        return train_bg, source(b.test_source, 1)
     if not isinstance(train_bg, bgmod.FolderBackgrounds):
-        return train_bg, train_bg
+        return train_bg, source(b.source, 1)
     files = list(train_bg.files)
     if len(files) < 10:
         log.warning("%s: fewer than 10 photos, so the test split shares the training backgrounds; set "
                     "backgrounds.test_source to keep them apart", train_bg.folder)
         return train_bg, train_bg
-    test_bg = bgmod.background_source(cfg.backgrounds.source, W, H, base_dir=cfg.base_dir)
+    test_bg = source(b.source, 1)
     train_bg.files = [f for i, f in enumerate(files) if i % 10 != 9]
     test_bg.files = [f for i, f in enumerate(files) if i % 10 == 9]
     return train_bg, test_bg

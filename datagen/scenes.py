@@ -12,7 +12,7 @@ import numpy as np
 
 from . import render
 from .context import GenContext
-from .writer import Frame, Instance, project_points
+from .writer import Frame, Instance, mask_bbox, project_points
 
 __all__ = ["rendered_frame", "test_frame", "blend_over", "bbox_obj"]
 
@@ -22,22 +22,24 @@ def blend_over(fg: np.ndarray, mask: np.ndarray, bg: np.ndarray, sigma_px: float
     mask edge is softened inward (alpha = gaussian-blurred mask, kept zero outside the mask), so no
     renderer background leaks in."""
     out = bg.copy()
-    ys, xs = np.nonzero(mask)
-    if ys.size == 0:
+    bx, by, bw, bh = mask_bbox(mask)
+    if bw < 0:
         return out
     if sigma_px <= 0:
-        out[mask] = fg[mask]
+        np.copyto(out, fg, where=mask[..., None])
         return out
     r = int(np.ceil(3 * sigma_px)) + 1
     H, W = mask.shape
-    y0, y1 = max(ys.min() - r, 0), min(ys.max() + r + 1, H)
-    x0, x1 = max(xs.min() - r, 0), min(xs.max() + r + 1, W)
-    m = mask[y0:y1, x0:x1].astype(np.float32)
-    a = cv2.GaussianBlur(m, (0, 0), sigma_px) * m
-    a = np.clip(2.0 * a, 0.0, 1.0)[..., None]         # interior stays 1; only the rim mixes
-    f = fg[y0:y1, x0:x1].astype(np.float32)
-    b = bg[y0:y1, x0:x1].astype(np.float32)
-    out[y0:y1, x0:x1] = np.clip(a * f + (1 - a) * b + 0.5, 0, 255).astype(np.uint8)
+    y0, y1 = max(by - r, 0), min(by + bh + r, H)
+    x0, x1 = max(bx - r, 0), min(bx + bw + r, W)
+    m = mask[y0:y1, x0:x1]
+    a = cv2.GaussianBlur(m.astype(np.float32), (0, 0), sigma_px)
+    a = np.minimum(2.0 * a, 1.0)                      # interior stays 1; only the rim mixes
+    crop = out[y0:y1, x0:x1]
+    np.copyto(crop, fg[y0:y1, x0:x1], where=m[..., None])
+    rim = np.nonzero(m & (a < 1.0))
+    ar = a[rim][:, None]
+    crop[rim] = np.clip(ar * fg[y0:y1, x0:x1][rim] + (1 - ar) * bg[y0:y1, x0:x1][rim] + 0.5, 0, 255).astype(np.uint8)
     return out
 
 

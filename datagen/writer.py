@@ -6,7 +6,6 @@ returns the JSON entries; :func:`write_scene_json` writes a scene's (or shard's)
 
 from __future__ import annotations
 
-import errno
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,12 +13,12 @@ import cv2
 import numpy as np
 
 from . import bop
+from .png import encode_png
 
 __all__ = ["Instance", "Frame", "write_frame", "write_scene_json", "gt_info_entry", "project_points",
-           "SCENE_JSON"]
+           "SCENE_JSON", "mask_bbox"]
 
 SCENE_JSON = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_kpts.json")
-_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 
 
 @dataclass
@@ -50,34 +49,35 @@ def project_points(pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray)
     return uvw[:, :2] / uvw[:, 2:3]
 
 
-def _imwrite(path: Path, img: np.ndarray, params=_PNG_FAST) -> None:
-    """cv2.imwrite that raises (OpenCV returns False, e.g. on a full disk)."""
-    if not cv2.imwrite(str(path), img, params):   # OpenCV's only sign of a full disk
-        raise OSError(errno.ENOSPC, "No space left on device (cv2.imwrite failed)", str(path))
+def _write_file(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path``; an error of the write itself (a full disk) names the file."""
+    try:
+        path.write_bytes(data)
+    except OSError as exc:
+        if exc.filename is None:
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
+        raise
 
 
-def _encode_png(img: np.ndarray, path: Path) -> bytes:
-    ok, buf = cv2.imencode(".png", img, _PNG_FAST)
-    if not ok:
-        raise RuntimeError(f"PNG encoding failed for {path}")
-    return buf.tobytes()
-
-
-def _bbox(mask: np.ndarray) -> list:
-    ys, xs = np.nonzero(mask)
-    if xs.size == 0:
+def mask_bbox(mask: np.ndarray) -> list:
+    """[x, y, w, h] of the set pixels of ``mask`` (H, W) bool; [-1, -1, -1, -1] when none is set."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if cols.size == 0:
         return [-1, -1, -1, -1]
-    x0, y0 = int(xs.min()), int(ys.min())
-    return [x0, y0, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1]
+    x0, y0 = int(cols[0]), int(rows[0])
+    return [x0, y0, int(cols[-1]) - x0 + 1, int(rows[-1]) - y0 + 1]
 
 
 def gt_info_entry(inst: Instance, depth: np.ndarray | None) -> dict:
     """BOP scene_gt_info entry: bbox_obj, bbox_visib, px_count_all, px_count_valid, px_count_visib,
     visib_fract. Counts are over the image (a truncated object counts only its pixels inside it)."""
-    n_all = int(inst.mask.sum())
-    n_vis = int(inst.mask_visib.sum())
-    n_valid = int((inst.mask & (depth > 0)).sum()) if depth is not None else n_all
-    return {"bbox_obj": [int(v) for v in inst.bbox_obj], "bbox_visib": _bbox(inst.mask_visib),
+    n_all = int(np.count_nonzero(inst.mask))
+    n_vis = int(np.count_nonzero(inst.mask_visib))
+    n_valid = n_all
+    if depth is not None and n_all:
+        x, y, w, h = mask_bbox(inst.mask)
+        n_valid = int(np.count_nonzero(inst.mask[y:y + h, x:x + w] & (depth[y:y + h, x:x + w] > 0)))
+    return {"bbox_obj": [int(v) for v in inst.bbox_obj], "bbox_visib": mask_bbox(inst.mask_visib),
             "px_count_all": n_all, "px_count_valid": n_valid, "px_count_visib": n_vis,
             "visib_fract": float(n_vis / n_all) if n_all else 0.0}
 
@@ -91,19 +91,22 @@ def write_frame(scene: Path, im_id: int, frame: Frame, jpeg_quality: int = 95) -
                            [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     if not ok:
         raise RuntimeError(f"JPEG encoding failed for image {im_id} of {scene}")
-    bop.rgb_path(scene, im_id).write_bytes(buf.tobytes())
+    _write_file(bop.rgb_path(scene, im_id), buf.tobytes())
     depth_scale = 1.0
     if frame.depth is not None:
-        depth_scale = 0.1 if float(frame.depth.max(initial=0.0)) < 6553.0 else 1.0
-        d = np.round(frame.depth / depth_scale)
-        _imwrite(bop.depth_path(scene, im_id), np.clip(d, 0, 65535).astype(np.uint16))
+        rows = np.flatnonzero(frame.depth.any(axis=1))            # only the rows the objects cover
+        band = frame.depth[rows[0]:rows[-1] + 1] if rows.size else frame.depth[:0]
+        depth_scale = 0.1 if float(band.max(initial=0.0)) < 6553.0 else 1.0
+        d16 = np.zeros(frame.depth.shape, np.uint16)
+        if rows.size:
+            d16[rows[0]:rows[-1] + 1] = np.clip(np.round(band / depth_scale), 0, 65535)
+        _write_file(bop.depth_path(scene, im_id), encode_png(d16))
     gts, infos, kpts = [], [], []
     for j, inst in enumerate(frame.instances):
-        full = _encode_png(inst.mask.astype(np.uint8) * 255, bop.mask_path(scene, im_id, j))
+        full = encode_png(inst.mask)
         same = np.array_equal(inst.mask, inst.mask_visib)          # unoccluded: encode once
-        bop.mask_path(scene, im_id, j).write_bytes(full)
-        bop.mask_visib_path(scene, im_id, j).write_bytes(
-            full if same else _encode_png(inst.mask_visib.astype(np.uint8) * 255, bop.mask_visib_path(scene, im_id, j)))
+        _write_file(bop.mask_path(scene, im_id, j), full)
+        _write_file(bop.mask_visib_path(scene, im_id, j), full if same else encode_png(inst.mask_visib))
         gts.append(bop.gt_entry(inst.R_m2c, inst.t_m2c, inst.obj_id))
         infos.append(gt_info_entry(inst, frame.depth))
         kpts.append({"obj_id": int(inst.obj_id),

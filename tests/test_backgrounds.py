@@ -199,3 +199,31 @@ def test_procedural_other_sizes():
         assert img.shape == (h, w, 3) and img.dtype == np.uint8
     with pytest.raises(BackgroundError, match="positive"):
         ProceduralBackgrounds(0, 480)
+
+
+def test_procedural_pool_is_order_and_instance_independent():
+    """A sample depends on its rng and the pool seed alone: not on what the source made before, nor on
+    which instance (worker process) makes it."""
+    a = ProceduralBackgrounds(W, H, seed=(7, 0), pool=16)
+    b = ProceduralBackgrounds(W, H, seed=(7, 0), pool=16)
+    fwd = [a.sample(np.random.default_rng(s)) for s in range(12)]
+    back = [b.sample(np.random.default_rng(s)) for s in reversed(range(12))][::-1]
+    for x, y in zip(fwd, back):
+        assert x.shape == (H, W, 3) and x.dtype == np.uint8
+        assert np.array_equal(x, y)
+    assert len(a._bases) <= 16
+    other = ProceduralBackgrounds(W, H, seed=(7, 1), pool=16).sample(np.random.default_rng(0))
+    assert np.abs(other.astype(int) - fwd[0]).mean() > 10.0     # another seed: another pool
+
+
+def test_procedural_pool_images_vary():
+    src = ProceduralBackgrounds(W, H, seed=3, pool=4)              # few pool images: the remix still varies
+    outs = [src.sample(np.random.default_rng(s)) for s in range(20)]
+    assert len({o.tobytes() for o in outs}) == 20
+    means = np.array([o.reshape(-1, 3).mean(0) for o in outs])
+    assert means.std(0).min() > 8.0
+    assert min(np.abs(outs[i].astype(int) - outs[j]).mean() for i in range(10) for j in range(i)) > 5.0
+    fresh = ProceduralBackgrounds(W, H, pool=0)
+    assert np.array_equal(fresh.sample(np.random.default_rng(5)), fresh.make(np.random.default_rng(5)))
+    with pytest.raises(BackgroundError, match="pool size must be >= 0"):
+        ProceduralBackgrounds(W, H, pool=-1)

@@ -32,6 +32,7 @@ def test_defaults_and_round_trip(tmp_path):
     ({**BASE, "render": {"msaa": "yes"}}, "key 'render.msaa' must be true or false"),
     ({**BASE, "poses": {"distance_mm": 5}}, "key 'poses.distance_mm' must be a list"),
     ({**BASE, "train_render": {"count": -3}}, "'train_render.count' must be >= 0"),
+    ({**BASE, "backgrounds": {"procedural_pool": -1}}, "'backgrounds.procedural_pool' must be >= 0"),
     ({"objects": [{"id": 1}]}, "missing required key 'objects[0].mesh'"),
     ({**BASE, "objects": [{"id": 1, "mesh": "a.ply", "units": "cm"}]}, "'objects[0].units' must be 'mm' or 'm'"),
     ({**BASE, "generate": {"backend": "ray"}}, "'generate.backend' must be 'loky' or 'dask'"),

@@ -256,7 +256,7 @@ def test_low_disk_estimate_stops_keeps_finished_scenes_and_resumes(reference, wo
     assert_same_dataset(ref, root)
 
 
-@pytest.mark.parametrize("how", ["enospc", "imwrite_false"])
+@pytest.mark.parametrize("how", ["enospc", "short_write"])
 def test_disk_full_stops_with_clear_error_and_resumes(reference, work, monkeypatch, how):
     ref, cfg, _ = reference
     root = work / f"full_{how}"
@@ -271,17 +271,19 @@ def test_disk_full_stops_with_clear_error_and_resumes(reference, work, monkeypat
 
         monkeypatch.setattr(genmod, "write_frame", failing)
         where = r"\.001001\.tmp \(No space left on device\)"
-    else:                                       # OpenCV reports a full disk by returning False, no exception
-        real, n = writer.cv2.imwrite, []
+    else:                     # the file opens, then its write fails: an OSError that names no file
+        real, n = Path.write_bytes, []
 
-        def failing(path, img, *a):
+        def failing(path, data):
             if "/depth/" in str(path):
                 n.append(path)
                 if len(n) >= 18:
-                    return False
-            return real(path, img, *a)
+                    with open(path, "wb"):
+                        pass
+                    raise OSError(errno.ENOSPC, "No space left on device")
+            return real(path, data)
 
-        monkeypatch.setattr(writer.cv2, "imwrite", failing)
+        monkeypatch.setattr(writer.Path, "write_bytes", failing)
         where = r"\.001001\.tmp/depth/000007\.png"
     with pytest.raises(GenerationError, match=f"disk full while writing .*{where}.* free: .*--resume"):
         generate(cfg, out=root, progress=False)
