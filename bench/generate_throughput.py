@@ -3,10 +3,11 @@
     python bench/generate_throughput.py [--pipeline pipelines/demo.yaml] [--images 600] [--workers 2]
     python bench/generate_throughput.py --full      # the default per-object job: 10,000 rendered + 10,000 fused
 
-Prints rendered images/s of `datagen generate` (the library call behind it; the second of two equal runs,
+Prints rendered images/s of `datagen generate` (the library call behind it; runs after a first equal run,
 so worker start-up is not counted, as in a long job; the first run's rate is printed too), the rate of a bare
 loop in the same run (render + JPEG encode only, same mesh, same worker count, through the same loky workers), their
-ratio, and fused images/s. --full also prints a table for 1 and 2 workers on a smaller job.
+ratio, and fused images/s. Generate and bare loop run --repeat times, interleaved; the best of each is
+compared (the machine's other load only slows a run down). --full also prints a table for 1 and 2 workers on a smaller job.
 """
 
 from __future__ import annotations
@@ -71,11 +72,14 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=600, help="rendered images per measured run")
     ap.add_argument("--fused", type=int, default=600, help="fused images per measured run")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=3, help="measured runs of each loop (the best is used)")
     ap.add_argument("--full", action="store_true")
+    ap.add_argument("--dir", default=None, help="where the generated sets are written (default: the system's "
+                                                 "temporary folder)")
     args = ap.parse_args()
     cfg = load_pipeline(args.pipeline)
     obj = cfg.objects[0].id
-    tmp = Path(tempfile.mkdtemp(prefix="bench_gen_"))
+    tmp = Path(tempfile.mkdtemp(prefix="bench_gen_", dir=args.dir))
     try:
         print(f"pipeline {args.pipeline}, {cfg.camera.width}x{cfg.camera.height}, object {obj}, "
               f"{args.workers} workers, {os.cpu_count()} cores")
@@ -83,14 +87,19 @@ def main() -> None:
         # objects, background pool); the second, same settings into another folder, is the steady state of a
         # long job
         cold = job(cfg, args.images, 0, args.workers, obj, tmp / "cold")
-        s = job(cfg, args.images, 0, args.workers, obj, tmp / "render")
-        gen_rate = args.images / s["phase_seconds"]["render"]
-        bare = bare_loop(cfg, obj, args.images, args.workers)
-        print(f"datagen generate, rendered split: {gen_rate:.1f} images/s (all files written; "
-              f"{s['seconds']:.1f} s wall for {args.images} images; the first run, with worker start-up, "
-              f"{args.images / cold['seconds']:.1f} images/s over {cold['seconds']:.1f} s)")
-        print(f"bare loop (render + JPEG encode): {bare:.1f} images/s")
-        print(f"ratio generate / bare: {gen_rate / bare:.2f}")
+        gen_rates, bare_rates = [], []
+        for r in range(args.repeat):                 # interleaved, so both see the same machine load
+            s = job(cfg, args.images, 0, args.workers, obj, tmp / f"render{r}")
+            gen_rates.append(args.images / s["phase_seconds"]["render"])
+            bare_rates.append(bare_loop(cfg, obj, args.images, args.workers))
+        gen_rate, bare = max(gen_rates), max(bare_rates)
+        print(f"datagen generate, rendered split: {gen_rate:.1f} images/s, best of {args.repeat} "
+              f"({', '.join(f'{v:.1f}' for v in gen_rates)}; all files written; the first run, with worker "
+              f"start-up, {args.images / cold['seconds']:.1f} images/s over {cold['seconds']:.1f} s)")
+        print(f"bare loop (render + JPEG encode): {bare:.1f} images/s, best of {args.repeat} "
+              f"({', '.join(f'{v:.1f}' for v in bare_rates)})")
+        print(f"ratio generate / bare: {gen_rate / bare:.2f} (best against best; run by run: "
+              f"{', '.join(f'{g / b:.2f}' for g, b in zip(gen_rates, bare_rates))})")
         f = job(cfg, max(40, args.fused // 4), args.fused, args.workers, obj, tmp / "fuse")
         print(f"datagen generate, fused split: {args.fused / f['phase_seconds']['fuse']:.1f} images/s "
               f"({len(cfg.objects)} objects per image, all files written)")

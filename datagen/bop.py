@@ -59,14 +59,16 @@ def mask_visib_path(scene: Path, im_id: int, inst: int) -> Path:
 # ------------------------------------------------------------------------------------------------- json
 
 
+def _top_keys(obj: dict) -> list:
+    keys = list(obj)
+    if keys and all(isinstance(k, int) or (isinstance(k, str) and k.isdigit()) for k in keys):
+        return sorted(keys, key=int)
+    return sorted(keys, key=str)
+
+
 def _sort_keys(obj):
     if isinstance(obj, dict):
-        keys = list(obj)
-        if keys and all(isinstance(k, int) or (isinstance(k, str) and k.isdigit()) for k in keys):
-            keys = sorted(keys, key=int)
-        else:
-            keys = sorted(keys, key=str)
-        return {str(k): _sort_keys(obj[k]) for k in keys}
+        return {str(k): _sort_keys(obj[k]) for k in _top_keys(obj)}
     if isinstance(obj, (list, tuple)):
         return [_sort_keys(v) for v in obj]
     if isinstance(obj, np.ndarray):
@@ -76,9 +78,30 @@ def _sort_keys(obj):
     return obj
 
 
+def _plain(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
 def dump_json(obj) -> str:
-    """Deterministic JSON text (integer keys in numeric order)."""
-    return json.dumps(_sort_keys(obj), indent=1) + "\n"
+    """Deterministic JSON text: a mapping is written one entry per line, its keys in order (integer keys in
+    numeric order), as the BOP toolkit writes its files; nested mappings have sorted keys."""
+    if not isinstance(obj, dict):
+        return json.dumps(_sort_keys(obj), indent=1) + "\n"
+    if not obj:
+        return "{}\n"
+
+    def value(v) -> str:
+        try:
+            return json.dumps(v, sort_keys=True, default=_plain)
+        except TypeError:             # keys of mixed types: order them as strings
+            return json.dumps(_sort_keys(v), sort_keys=True)
+
+    lines = [f" {json.dumps(str(k))}: {value(obj[k])}" for k in _top_keys(obj)]
+    return "{\n" + ",\n".join(lines) + "\n}\n"
 
 
 def write_json_atomic(path: str | Path, obj) -> None:

@@ -207,6 +207,9 @@ def _check_owner(root: Path, run_id: str | None) -> None:
 # --------------------------------------------------------------------------------------- shard worker
 
 
+_OWNER_CHECK_S = 0.25     # a shard re-reads the run file at most this often (and before its done marker)
+
+
 def _done_marker(tmp_scene: Path, first: int) -> Path:
     return tmp_scene / f".done_{first:06d}.json"
 
@@ -256,17 +259,21 @@ def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
     nbytes = 0
     try:
         _check_owner(root, run_id)
+        checked = time.monotonic()
         make_scene_dirs(tmp)
         for k, im_id in enumerate(shard.im_ids):
             index = shard.first + k
             rng = image_rng(cfg.seed, shard.obj_id, shard.split, index)
             frame = maker(ctx, rng, shard.obj_id) if shard.split in PER_OBJECT_SPLITS else maker(ctx, rng)
-            _check_owner(root, run_id)
+            if time.monotonic() - checked > _OWNER_CHECK_S:
+                _check_owner(root, run_id)
+                checked = time.monotonic()
             entries[im_id] = write_frame(tmp, im_id, frame, cfg.generate.jpeg_quality)
-            for p in _frame_files(tmp, im_id, frame):     # cv2.imwrite reports a full disk by returning False
-                if not p.is_file():
-                    raise _disk_full_error(p)
-                nbytes += p.stat().st_size
+            for p in _frame_files(tmp, im_id, frame):
+                try:
+                    nbytes += p.stat().st_size
+                except FileNotFoundError:
+                    raise _disk_full_error(p) from None
         _check_owner(root, run_id)
         bop.write_json_atomic(_done_marker(tmp, shard.first), entries)
     except OSError as exc:

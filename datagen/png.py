@@ -3,7 +3,7 @@
 The object of a generated image covers a band of its rows; the rows above and below are zero. Generic
 encoders (libpng through OpenCV) run their filters and zlib over every row, which costs more than the rest of
 writing an image. Here the zero rows are emitted as pre-compressed deflate segments (cached per row length
-and count), and only the band of rows that holds something is filtered (PNG filter Sub) and compressed
+and count), and only the band of rows that holds something is filtered (PNG filter Up) and compressed
 (zlib level 1). The result is a standard PNG (8- or 16-bit greyscale, one zlib stream in one IDAT chunk) that
 any decoder reads back bit-exactly.
 """
@@ -79,9 +79,9 @@ def encode_png(img: np.ndarray) -> bytes:
     if r1 > r0:
         band = rows[r0:r1].view(np.uint8)            # (rows, W * bpp), big-endian samples
         raw = np.empty((r1 - r0, row_bytes), np.uint8)
-        raw[:, 0] = 1                                           # filter Sub: byte minus the byte bpp left
-        raw[:, 1:1 + bpp] = band[:, :bpp]
-        np.subtract(band[:, bpp:], band[:, :-bpp], out=raw[:, 1 + bpp:])
+        raw[:, 0] = 2                                           # filter Up: byte minus the byte above
+        raw[0, 1:] = band[0]                                    # the row above the band is zero
+        np.subtract(band[1:], band[:-1], out=raw[1:, 1:])
         segments.append(_deflate_segment(raw))
         adler = zlib.adler32(raw, adler)
     segments += _zero_rows(row_bytes, H - r1)

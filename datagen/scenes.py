@@ -17,11 +17,12 @@ from .writer import Frame, Instance, mask_bbox, project_points
 __all__ = ["rendered_frame", "test_frame", "blend_over", "bbox_obj"]
 
 
-def blend_over(fg: np.ndarray, mask: np.ndarray, bg: np.ndarray, sigma_px: float) -> np.ndarray:
+def blend_over(fg: np.ndarray, mask: np.ndarray, bg: np.ndarray, sigma_px: float,
+               in_place: bool = False) -> np.ndarray:
     """Composite ``fg`` (H, W, 3) uint8 over ``bg`` where ``mask`` (H, W) bool is set; with sigma_px > 0 the
     mask edge is softened inward (alpha = gaussian-blurred mask, kept zero outside the mask), so no
-    renderer background leaks in."""
-    out = bg.copy()
+    renderer background leaks in. ``in_place``: write into ``bg`` and return it."""
+    out = bg if in_place else bg.copy()
     bx, by, bw, bh = mask_bbox(mask)
     if bw < 0:
         return out
@@ -35,11 +36,12 @@ def blend_over(fg: np.ndarray, mask: np.ndarray, bg: np.ndarray, sigma_px: float
     m = mask[y0:y1, x0:x1]
     a = cv2.GaussianBlur(m.astype(np.float32), (0, 0), sigma_px)
     a = np.minimum(2.0 * a, 1.0)                      # interior stays 1; only the rim mixes
-    crop = out[y0:y1, x0:x1]
-    np.copyto(crop, fg[y0:y1, x0:x1], where=m[..., None])
+    crop, fcrop = out[y0:y1, x0:x1], fg[y0:y1, x0:x1]
     rim = np.nonzero(m & (a < 1.0))
     ar = a[rim][:, None]
-    crop[rim] = np.clip(ar * fg[y0:y1, x0:x1][rim] + (1 - ar) * bg[y0:y1, x0:x1][rim] + 0.5, 0, 255).astype(np.uint8)
+    mixed = np.clip(ar * fcrop[rim] + (1 - ar) * bg[y0:y1, x0:x1][rim] + 0.5, 0, 255).astype(np.uint8)
+    np.copyto(crop, fcrop, where=m[..., None])
+    crop[rim] = mixed
     return out
 
 
@@ -73,7 +75,7 @@ def rendered_frame(ctx: GenContext, rng: np.random.Generator, obj_id: int) -> Fr
     poses = [(obj_id, R, t)]
     out = _render_instances(ctx, rng, poses)
     bg = ctx.backgrounds.sample(rng)
-    rgb = blend_over(out.color, out.masks[0], bg, ctx.cfg.render.edge_blend_px)
+    rgb = blend_over(out.color, out.masks[0], bg, ctx.cfg.render.edge_blend_px, in_place=True)
     return Frame(rgb=rgb, K=ctx.K.copy(), instances=_instances(ctx, poses, out), depth=out.depth)
 
 
@@ -95,5 +97,5 @@ def test_frame(ctx: GenContext, rng: np.random.Generator, obj_id: int | None = N
     out = _render_instances(ctx, rng, poses)
     bg = ctx.test_backgrounds.sample(rng)
     union = out.masks.any(axis=0)
-    rgb = blend_over(out.color, union, bg, ctx.cfg.render.edge_blend_px)
+    rgb = blend_over(out.color, union, bg, ctx.cfg.render.edge_blend_px, in_place=True)
     return Frame(rgb=rgb, K=ctx.K.copy(), instances=_instances(ctx, poses, out), depth=out.depth)

@@ -94,12 +94,10 @@ def write_frame(scene: Path, im_id: int, frame: Frame, jpeg_quality: int = 95) -
     _write_file(bop.rgb_path(scene, im_id), buf.tobytes())
     depth_scale = 1.0
     if frame.depth is not None:
-        rows = np.flatnonzero(frame.depth.any(axis=1))            # only the rows the objects cover
-        band = frame.depth[rows[0]:rows[-1] + 1] if rows.size else frame.depth[:0]
-        depth_scale = 0.1 if float(band.max(initial=0.0)) < 6553.0 else 1.0
-        d16 = np.zeros(frame.depth.shape, np.uint16)
-        if rows.size:
-            d16[rows[0]:rows[-1] + 1] = np.clip(np.round(band / depth_scale), 0, 65535)
+        depth = np.asarray(frame.depth, np.float32)
+        depth_scale = 0.1 if float(depth.max(initial=0.0)) < 6553.0 else 1.0
+        # depth / depth_scale rounded to nearest (ties to even) and saturated to [0, 65535], in one pass
+        d16 = cv2.multiply(depth, 1.0 / depth_scale, dtype=cv2.CV_16U)
         _write_file(bop.depth_path(scene, im_id), encode_png(d16))
     gts, infos, kpts = [], [], []
     for j, inst in enumerate(frame.instances):

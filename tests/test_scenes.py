@@ -24,8 +24,9 @@ def test_blend_matches_reference_and_keeps_renderer_black_out():
         cv2.circle(mask.view(np.uint8), (int(cx), int(cy)), int(rng.integers(3, 60)), 1, -1)
         mask[rng.integers(0, H, 5), rng.integers(0, W, 5)] = True         # and a few lone pixels
         sigma = float(rng.uniform(0.5, 2.5))
-        out = blend_over(fg, mask, bg, sigma)
         ref = reference_blend(fg, mask, bg, sigma)
+        out = blend_over(fg, mask, bg, sigma)
+        assert np.array_equal(blend_over(fg, mask, bg.copy(), sigma, in_place=True), out)
         # the blend is computed in a crop around the mask: blur support that the crop cuts changes alpha
         # by at most a rounding step
         assert np.abs(out.astype(int) - ref).max() <= 1
