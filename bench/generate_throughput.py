@@ -5,9 +5,10 @@
 
 Prints rendered images/s of `datagen generate` (the library call behind it; runs after a first equal run,
 so worker start-up is not counted, as in a long job; the first run's rate is printed too), the rate of a bare
-loop in the same run (render + JPEG encode only, same mesh, same worker count, through the same loky workers), their
-ratio, and fused images/s. Generate and bare loop run --repeat times, interleaved; the best of each is
-compared (the machine's other load only slows a run down). --full also prints a table for 1 and 2 workers on a smaller job.
+loop in the same run (render + JPEG encode only, same mesh, same worker count, through the same loky
+workers), their ratio, and fused images/s. Generate and bare loop run --repeat times, interleaved; the best of
+each is compared (the machine's other load only slows a run down). --full also prints a table for 1 and 2
+workers on a smaller job.
 """
 
 from __future__ import annotations

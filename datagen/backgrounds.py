@@ -198,9 +198,9 @@ class ProceduralBackgrounds:
     With ``pool`` > 0 (the default), :meth:`sample` works like a folder of ``pool`` such images made at 1.25
     times the output size: it draws one, takes a W x H window of it at a random place, maps its colours by
     a random saturation, gain and offset per channel, flips it half the time and draws 0..6 fresh shapes on it
-    (about 0.5 ms). Pool image ``i`` is made from the seed ``(seed..., i)`` alone, on first use, so every process holds
-    the same pool and the output depends only on ``rng`` and ``seed``. ``pool=0``: every sample is a
-    :meth:`make`.
+    (about 0.5 ms). Pool image ``i`` is made from the seed ``(seed..., i)`` alone, on first use, so every
+    process holds the same pool and the output depends only on ``rng`` and ``seed``. ``pool=0``: every sample
+    is a :meth:`make`.
     """
 
     BASE_SCALE = 1.25           # pool images are this much larger than the output: room for the window
