@@ -67,6 +67,14 @@ def job(cfg, rendered: int, fused: int, workers: int, obj_id: int, out: Path) ->
     return generate(c, out=out, objects=[obj_id] if fused == 0 else None, progress=False)
 
 
+def settle(tmp: Path) -> None:
+    """Remove the sets written so far and flush the page cache, so that a measured run does not pay for the
+    write-back of an earlier one."""
+    for p in tmp.iterdir():
+        shutil.rmtree(p, ignore_errors=True)
+    os.sync()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pipeline", default=str(ROOT / "pipelines" / "demo.yaml"))
@@ -90,8 +98,10 @@ def main() -> None:
         cold = job(cfg, args.images, 0, args.workers, obj, tmp / "cold")
         gen_rates, bare_rates = [], []
         for r in range(args.repeat):                 # interleaved, so both see the same machine load
+            settle(tmp)
             s = job(cfg, args.images, 0, args.workers, obj, tmp / f"render{r}")
             gen_rates.append(args.images / s["phase_seconds"]["render"])
+            settle(tmp)
             bare_rates.append(bare_loop(cfg, obj, args.images, args.workers))
         gen_rate, bare = max(gen_rates), max(bare_rates)
         print(f"datagen generate, rendered split: {gen_rate:.1f} images/s, best of {args.repeat} "

@@ -1,5 +1,5 @@
 # The CPU accuracy check of bench/accuracy.py: PVNet against PVNet + Innovation CNN on the `test` split, at a
-# size that trains in about 20 minutes on 2 cores. Easier than the demo so that PVNet learns something in that
+# size that trains in about 45 minutes on 2 cores. Easier than the demo so that PVNet learns something in that
 # budget: objects nearer the camera, an elevation band, milder augmentation, one object trained (the other two
 # are in every test image as occluders and in the fused training images). Paths are relative to this file.
 seed: 1
@@ -26,7 +26,7 @@ test: {count: 60}
 generate: {workers: 2, scene_size: 200, shard_size: 50}
 pvnet:
   epochs: 100
-  max_steps: 2000
+  max_steps: 5000
   batch_size: 16
   lr: 0.001
   height: 72
@@ -38,7 +38,7 @@ pvnet:
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
 innov:
   epochs: 100
-  max_steps: 600
+  max_steps: 1000
   batch_size: 16
   lr: 0.001
   height: 72
