@@ -92,6 +92,14 @@ def pose_from_field(mask: torch.Tensor, X: torch.Tensor, kpts_3d: np.ndarray, K_
     return out
 
 
+def voting_generator(device, seed: int, first: int, stage: int) -> torch.Generator:
+    """The RANSAC generator of one voting call: seeded from (seed, the batch's first image, stage), with stage 0
+    for PVNet's X(0), t for iteration t and t_max + 1 for the final state; so PVNet's poses do not depend on
+    whether (or how long) the Innovation CNN is evaluated after it."""
+    state = np.random.SeedSequence([int(seed), int(first), int(stage)]).generate_state(2, np.uint32)
+    return torch.Generator(device=device).manual_seed(int(state[0]) << 32 | int(state[1]))
+
+
 def score_pose(R_est, t_est, R_gt, t_gt, K_src, obj: ObjectModel) -> dict:
     """ADD(-S) in mm and 2D projection in px (at the source camera K_src) with their thresholds."""
     if R_est is None:
@@ -169,7 +177,6 @@ def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: E
         raise EvaluationError(f"{root}: no test images of object {obj_id} in split '{ev.split}'")
     first = ds[order[0]]
     M.check_units(obj.pts, first["t_m2c"].numpy(), obj.diameter)
-    gen = torch.Generator(device=dev).manual_seed(ev.seed)
     res_pv, res_in, overlays = [], [], []
     overlay_ts = [0, ev.t_max // 3, 2 * ev.t_max // 3, ev.t_max]
     record_ts = set(range(0, ev.t_max + 1, max(1, ev.record_every))) | set(overlay_ts)
@@ -189,7 +196,7 @@ def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: E
         out = pvnet(img)
         pmask = out["seg"].argmax(1) > 0
         X0 = normalize_field(out["vertex"].float()) * pmask.unsqueeze(1)
-        poses0 = pose_from_field(pmask, X0, obj.kpts_3d, K_out, ev, gen)
+        poses0 = pose_from_field(pmask, X0, obj.kpts_3d, K_out, ev, voting_generator(dev, ev.seed, s0, 0))
         sd0 = _sd(X0, pmask, kpts_gt)
         for b, p in enumerate(poses0):
             r = {"index": int(samples[b]["index"]), "reason": p["reason"], "sd": float(sd0[b]),
@@ -202,13 +209,15 @@ def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: E
                 if t not in record_ts:
                     return
                 sds = _sd(X, pmask, kpts_gt)
-                poses = pose_from_field(pmask, X, obj.kpts_3d, K_out, ev, gen) if t else poses0
+                poses = (pose_from_field(pmask, X, obj.kpts_3d, K_out, ev, voting_generator(dev, ev.seed, s0, t))
+                         if t else poses0)
                 curve_batch[t] = (sds, [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj)
                                         for b, q in enumerate(poses)], poses)
 
             rr = refine(X0, pmask, network_innovation(innov, img), alpha=ev.alpha, t_max=ev.t_max, tol=ev.tol,
                         callback=on_iter)
-            posesT = pose_from_field(pmask, rr.X, obj.kpts_3d, K_out, ev, gen)
+            posesT = pose_from_field(pmask, rr.X, obj.kpts_3d, K_out, ev,
+                                     voting_generator(dev, ev.seed, s0, ev.t_max + 1))
             sdT = _sd(rr.X, pmask, kpts_gt)
             scoresT = [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj) for b, q in enumerate(posesT)]
             for t in sorted(record_ts):

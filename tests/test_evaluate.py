@@ -87,3 +87,16 @@ def test_bop_test_targets_restrict_the_images(trained, tmp_path):
     ev = EvaluateConfig(t_max=1, batch_size=4, overlays=0, test_targets=str(targets))
     res = evaluate_object(data, 1, pv, ev, progress=False)
     assert res["images"] == 2 and [r["index"] for r in res["pvnet"]] == [1, 4]
+
+
+def test_pvnet_scores_do_not_depend_on_the_refinement(trained):
+    """PVNet's column is the same whether the Innovation CNN is evaluated after it or not, and however long."""
+    data, pv, inn = trained
+    ev = EvaluateConfig(alpha=0.05, t_max=3, batch_size=3, overlays=0)
+    alone = evaluate_object(data, 1, pv, ev, progress=False)
+    both = evaluate_object(data, 1, pv, ev, innov_ckpt=inn, progress=False)
+    longer = evaluate_object(data, 1, pv, dataclasses.replace(ev, t_max=6), innov_ckpt=inn, progress=False)
+    keep = ("index", "reason", "add", "proj", "sd")
+    rows = [json.dumps([{k: r[k] for k in keep} for r in res["pvnet"]]) for res in (alone, both, longer)]
+    assert rows[0] == rows[1] == rows[2]                                  # (as text: NaN State Distances)
+    assert len(alone["pvnet"]) == 6 and sum(r["add"] is not None for r in alone["pvnet"]) >= 1
