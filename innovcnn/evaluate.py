@@ -94,8 +94,9 @@ def pose_from_field(mask: torch.Tensor, X: torch.Tensor, kpts_3d: np.ndarray, K_
 
 def voting_generator(device, seed: int, first: int, stage: int) -> torch.Generator:
     """The RANSAC generator of one voting call: seeded from (seed, the batch's first image, stage), with stage 0
-    for PVNet's X(0), t for iteration t and t_max + 1 for the final state; so PVNet's poses do not depend on
-    whether (or how long) the Innovation CNN is evaluated after it."""
+    for PVNet's X(0) and t for iteration t (the final state is voted as t_max, so the table's result is the
+    curve's last point); so PVNet's poses do not depend on whether (or how long) the Innovation CNN is
+    evaluated after it."""
     state = np.random.SeedSequence([int(seed), int(first), int(stage)]).generate_state(2, np.uint32)
     return torch.Generator(device=device).manual_seed(int(state[0]) << 32 | int(state[1]))
 
@@ -216,8 +217,7 @@ def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: E
 
             rr = refine(X0, pmask, network_innovation(innov, img), alpha=ev.alpha, t_max=ev.t_max, tol=ev.tol,
                         callback=on_iter)
-            posesT = pose_from_field(pmask, rr.X, obj.kpts_3d, K_out, ev,
-                                     voting_generator(dev, ev.seed, s0, ev.t_max + 1))
+            posesT = pose_from_field(pmask, rr.X, obj.kpts_3d, K_out, ev, voting_generator(dev, ev.seed, s0, ev.t_max))
             sdT = _sd(rr.X, pmask, kpts_gt)
             scoresT = [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj) for b, q in enumerate(posesT)]
             for t in sorted(record_ts):

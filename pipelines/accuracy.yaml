@@ -1,5 +1,5 @@
 # The CPU accuracy check of bench/accuracy.py: PVNet against PVNet + Innovation CNN on the `test` split, at a
-# size that trains in about 45 minutes on 2 cores. Easier than the demo so that PVNet learns something in that
+# size that trains in about 25 minutes on 2 cores. Easier than the demo so that PVNet learns something in that
 # budget: objects nearer the camera, an elevation band, milder augmentation, one object trained (the other two
 # are in every test image as occluders and in the fused training images). Paths are relative to this file.
 seed: 1
@@ -22,7 +22,7 @@ poses:
 backgrounds: {source: procedural}
 train_render: {count: 800}
 train_fuse: {count: 800}
-test: {count: 60}
+test: {count: 300}
 generate: {workers: 2, scene_size: 200, shard_size: 50}
 pvnet:
   epochs: 100
