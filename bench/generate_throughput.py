@@ -1,6 +1,6 @@
 """Generation throughput at 640x480, all files written, against a bare render + JPEG loop.
 
-    python bench/generate_throughput.py [--pipeline pipelines/demo.yaml] [--images 600] [--workers 2]
+    python bench/generate_throughput.py [--pipeline pipelines/demo.yaml] [--images 1000] [--workers 2]
     python bench/generate_throughput.py --full      # the default per-object job: 10,000 rendered + 10,000 fused
 
 Prints rendered images/s of `datagen generate` (the library call behind it; runs after a first equal run,
@@ -78,7 +78,7 @@ def settle(tmp: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pipeline", default=str(ROOT / "pipelines" / "demo.yaml"))
-    ap.add_argument("--images", type=int, default=600, help="rendered images per measured run")
+    ap.add_argument("--images", type=int, default=1000, help="rendered images per measured run")
     ap.add_argument("--fused", type=int, default=600, help="fused images per measured run")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=3, help="measured runs of each loop (the best is used)")
