@@ -59,7 +59,8 @@ def mask_visib_path(scene: Path, im_id: int, inst: int) -> Path:
 # ------------------------------------------------------------------------------------------------- json
 
 
-def _top_keys(obj: dict) -> list:
+def _ordered_keys(obj: dict) -> list:
+    """A mapping's keys in file order: numerically when all are integers (or digit strings), else as text."""
     keys = list(obj)
     if keys and all(isinstance(k, int) or (isinstance(k, str) and k.isdigit()) for k in keys):
         return sorted(keys, key=int)
@@ -68,7 +69,7 @@ def _top_keys(obj: dict) -> list:
 
 def _sort_keys(obj):
     if isinstance(obj, dict):
-        return {str(k): _sort_keys(obj[k]) for k in _top_keys(obj)}
+        return {str(k): _sort_keys(obj[k]) for k in _ordered_keys(obj)}
     if isinstance(obj, (list, tuple)):
         return [_sort_keys(v) for v in obj]
     if isinstance(obj, np.ndarray):
@@ -100,7 +101,7 @@ def dump_json(obj) -> str:
         except TypeError:             # keys of mixed types: order them as strings
             return json.dumps(_sort_keys(v), sort_keys=True)
 
-    lines = [f" {json.dumps(str(k))}: {value(obj[k])}" for k in _top_keys(obj)]
+    lines = [f" {json.dumps(str(k))}: {value(obj[k])}" for k in _ordered_keys(obj)]
     return "{\n" + ",\n".join(lines) + "\n}\n"
 
 
