@@ -61,6 +61,7 @@ def job(cfg, rendered: int, fused: int, workers: int, obj_id: int, out: Path) ->
     c = dataclasses.replace(cfg, train_render=dataclasses.replace(cfg.train_render, count=rendered),
                             train_fuse=dataclasses.replace(cfg.train_fuse, count=fused),
                             test=dataclasses.replace(cfg.test, count=0),
+                            val=dataclasses.replace(cfg.val, count=0),
                             generate=dataclasses.replace(cfg.generate, workers=workers))
     if out.exists():
         shutil.rmtree(out)

@@ -85,6 +85,7 @@ def load_config_with_flags(args):
     override(cfg, **{"output": str(Path(out).resolve()) if out else None, "seed": getattr(args, "seed", None),
                      "train_render.count": getattr(args, "rendered", None),
                      "train_fuse.count": getattr(args, "fused", None), "test.count": getattr(args, "test", None),
+                     "val.count": getattr(args, "val", None),
                      "generate.workers": getattr(args, "workers", None),
                      "generate.backend": getattr(args, "backend", None),
                      "generate.scheduler": getattr(args, "scheduler", None),
@@ -149,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--rendered", type=_count, default=None, help="rendered images per object")
     g.add_argument("--fused", type=_count, default=None, help="fused images (each object appears in each)")
     g.add_argument("--test", type=_count, default=None, help="test images")
+    g.add_argument("--val", type=_count, default=None, help="val images (made like test, with their own seeds)")
     g.add_argument("--workers", type=int, default=None)
     g.add_argument("--backend", choices=["loky", "dask"], default=None)
     g.add_argument("--scheduler", default=None, help="dask scheduler address (default: a LocalCluster)")

@@ -102,7 +102,7 @@ class PoseConfig:
 @dataclass
 class BackgroundConfig:
     source: str = "procedural"         # procedural | a folder of photos (searched recursively)
-    test_source: Optional[str] = None  # backgrounds of the test split; None: kept apart by seed
+    test_source: Optional[str] = None  # backgrounds of the test and val splits; None: kept apart by seed
     procedural_pool: int = 64          # procedural: images made once per process and re-cropped, re-coloured
                                        # and re-cluttered per image (0: each background made from scratch)
 
@@ -153,6 +153,7 @@ class PipelineConfig:
     train_render: SplitConfig = field(default_factory=lambda: SplitConfig(10000))
     train_fuse: FuseConfig = field(default_factory=lambda: FuseConfig(10000))
     test: SplitConfig = field(default_factory=lambda: SplitConfig(200))
+    val: SplitConfig = field(default_factory=lambda: SplitConfig(200))   # made like test, with its own seeds
     generate: GenerateConfig = field(default_factory=GenerateConfig)
     # innovcnn's sections, parsed there
     pvnet: dict = field(default_factory=dict)
@@ -286,7 +287,8 @@ def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
         if o.units not in (None, "mm", "m"):
             raise ConfigError(f"{where}: 'objects[{i}].units' must be 'mm' or 'm', got {o.units!r}")
     for key, n in (("train_render.count", cfg.train_render.count), ("train_fuse.count", cfg.train_fuse.count),
-                   ("test.count", cfg.test.count), ("backgrounds.procedural_pool", cfg.backgrounds.procedural_pool)):
+                   ("test.count", cfg.test.count), ("val.count", cfg.val.count),
+                   ("backgrounds.procedural_pool", cfg.backgrounds.procedural_pool)):
         if n < 0:
             raise ConfigError(f"{where}: '{key}' must be >= 0, got {n}")
     if cfg.camera.width <= 0 or cfg.camera.height <= 0:

@@ -58,7 +58,7 @@ def background_sources(cfg: PipelineConfig) -> tuple:
     """(training source, test source). Without ``backgrounds.test_source``, a photo folder is split: every
     10th file (sorted order) is kept for the test split only; procedural backgrounds are kept apart by their
     seeds (pool seed (seed, 0) for training, (seed, 1) for the test split; and the split is part of every
-    image's seed)."""
+    image's seed). The val split's source is :func:`val_background_source`."""
     W, H = cfg.camera.width, cfg.camera.height
     b = cfg.backgrounds
 
@@ -82,6 +82,19 @@ def background_sources(cfg: PipelineConfig) -> tuple:
     return train_bg, test_bg
 
 
+def val_background_source(cfg: PipelineConfig, test_bg):
+    """The val split's backgrounds: held out from training exactly as the test split's. Photos (a split-off
+    tenth of ``backgrounds.source``, or ``backgrounds.test_source``) are shared with the test split;
+    procedural backgrounds get their own pool seed (seed, 2), so val shares no pool image with training
+    (seed, 0) or test (seed, 1). Each val image's own seed differs from every test image's by the split
+    code anyway (datagen.generate.SPLIT_CODES)."""
+    if not isinstance(test_bg, bgmod.ProceduralBackgrounds):
+        return test_bg
+    b = cfg.backgrounds
+    return bgmod.background_source("procedural", cfg.camera.width, cfg.camera.height, base_dir=cfg.base_dir,
+                                   seed=(cfg.seed, 2), procedural_pool=b.procedural_pool)
+
+
 @dataclass
 class GenContext:
     cfg: PipelineConfig
@@ -92,6 +105,7 @@ class GenContext:
     samplers: dict                                 # {obj_id: pose sampler}
     backgrounds: object                            # training background source
     test_backgrounds: object                       # background source of the test split
+    val_backgrounds: object = None                 # of the val split (val_background_source); None: test's
     cache: dict = field(default_factory=dict)      # per-process caches of later stages (e.g. fusion pool)
     _renderer: object = field(default=None, repr=False)
 
@@ -121,7 +135,8 @@ def build_context(cfg: PipelineConfig) -> GenContext:
     train_bg, test_bg = background_sources(cfg)
     return GenContext(cfg=cfg, K=K, meshes=meshes, kpts_3d=kp,
                       hull={oid: _hull_points(m.vertices) for oid, m in meshes.items()},
-                      samplers=samplers, backgrounds=train_bg, test_backgrounds=test_bg)
+                      samplers=samplers, backgrounds=train_bg, test_backgrounds=test_bg,
+                      val_backgrounds=val_background_source(cfg, test_bg))
 
 
 def get_context(cfg: PipelineConfig) -> GenContext:

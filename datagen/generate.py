@@ -14,14 +14,16 @@ refuses a folder whose owner is alive on this host.
 
 Seeds: image ``i`` of object ``o`` in split ``s`` draws all its randomness from
 ``numpy.random.default_rng([seed, o, SPLIT_CODES[s], i])`` (``o = 0`` for multi-object splits), so the
-output is the same for any number of workers, any backend and any interruption.
+output is the same for any number of workers, any backend and any interruption. Every split has its own
+code (train_render 1, train_fuse 2, test 3, val 4), so no two splits share an image seed: ``val`` is made
+exactly like ``test`` (several objects rendered together over held-out backgrounds) from other seeds.
 
 Scene numbering: per-object splits (train_render) put object ``o``'s image ``i`` in scene
-``o * 1000 + i // scene_size``; multi-object splits (train_fuse, test) in scene ``i // scene_size``.
+``o * 1000 + i // scene_size``; multi-object splits (train_fuse, test, val) in scene ``i // scene_size``.
 
-Phases: the rendered and test splits first; the fused split cuts out of the finished rendered split, so it
-runs second. With ``objects`` a subset, the fused split is skipped (with a warning) while the rendered split
-of some pipeline object is unfinished; a later run with ``--resume`` makes it.
+Phases: the rendered, test and val splits first; the fused split cuts out of the finished rendered split, so
+it runs second. With ``objects`` a subset, the fused split is skipped (with a warning) while the rendered
+split of some pipeline object is unfinished; a later run with ``--resume`` makes it.
 
 Disk: after every shard the space still needed is estimated from the bytes written so far (+5 %) and checked
 against the free space; a full disk (ENOSPC, or an image OpenCV failed to write) stops the run with a
@@ -62,7 +64,7 @@ __all__ = ["Shard", "ShardResult", "plan_shards", "generate", "GenerationError",
            "frame_makers", "prepare_output", "write_dataset_files", "run_shard", "finalize_scene",
            "pending_shards", "tmp_scene_dir", "config_differences", "RUN_FILE", "RUN_ONLY_KEYS"]
 
-SPLIT_CODES = {"train_render": 1, "train_fuse": 2, "test": 3}
+SPLIT_CODES = {"train_render": 1, "train_fuse": 2, "test": 3, "val": 4}   # never renumber: they seed images
 PER_OBJECT_SPLITS = ("train_render",)
 # keys that do not change a byte of the dataset: how it is run, and innovcnn's sections
 RUN_ONLY_KEYS = ("generate.workers", "generate.backend", "generate.scheduler", "output", "render.recreate_every",
@@ -86,7 +88,8 @@ def image_rng(seed: int, obj_id: int, split: str, index: int) -> np.random.Gener
 def frame_makers() -> dict:
     """{split: function making one frame}; imported on first use (they pull in the renderer)."""
     from . import compose, scenes
-    return {"train_render": scenes.rendered_frame, "test": scenes.test_frame, "train_fuse": compose.fused_frame}
+    return {"train_render": scenes.rendered_frame, "test": scenes.test_frame, "val": scenes.val_frame,
+            "train_fuse": compose.fused_frame}
 
 
 def _human(nbytes: float) -> str:
@@ -139,6 +142,7 @@ def plan_shards(cfg: PipelineConfig, objects: list[int] | None = None) -> list[S
         add("train_render", oid, cfg.train_render.count, oid * 1000)
     add("train_fuse", 0, cfg.train_fuse.count, 0)
     add("test", 0, cfg.test.count, 0)
+    add("val", 0, cfg.val.count, 0)
     return shards
 
 
@@ -350,7 +354,8 @@ def resolved_config(cfg: PipelineConfig) -> dict:
 
 
 def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool) -> None:
-    """Check the output folder: empty, or ``overwrite`` (cleared), or ``resume`` with the same config."""
+    """Check the output folder: empty, or ``overwrite`` (cleared), or ``resume`` with the same config (a
+    dataset made before the val split existed resumes with any ``val`` section: its val split is made)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise GenerationError(f"{out}: output path exists and is not a folder")
@@ -363,7 +368,11 @@ def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool
             if not meta.is_file():
                 raise GenerationError(f"{out}: --resume given but the folder has no dataset.yaml")
             old = yaml.safe_load(meta.read_text()) or {}
-            diff = config_differences(old.get("config", {}), resolved_config(cfg))
+            new = resolved_config(cfg)
+            old_cfg = dict(old.get("config") or {})
+            if "val" not in old_cfg and not (out / "val").exists():
+                old_cfg["val"] = new["val"]     # made before the val split existed: val is made fresh
+            diff = config_differences(old_cfg, new)
             if diff:
                 raise GenerationError(f"{out}: --resume refused, the dataset was made with a different config; "
                                       f"keys that differ: {', '.join(diff)}")

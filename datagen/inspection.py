@@ -19,7 +19,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["inspect_dataset", "InspectError", "box_corners", "draw_box", "SPLITS"]
 
-SPLITS = ("train_render", "train_fuse", "test")
+SPLITS = ("train_render", "train_fuse", "test", "val")
 _COLORS = [(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180),
            (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212)]
 

@@ -1,5 +1,6 @@
-"""Frames made by rendering: the rendered split (one object over a background) and the test split
-(several objects rendered together at fresh poses, so occlusion comes from the renderer).
+"""Frames made by rendering: the rendered split (one object over a background), and the test and val splits
+(several objects rendered together at fresh poses, so occlusion comes from the renderer; val is made exactly
+like test, from its own seeds, over the val backgrounds).
 
 Each function takes the process context, a ``numpy.random.Generator`` seeded from (seed, object, split,
 index) alone, and returns a :class:`datagen.writer.Frame`.
@@ -14,7 +15,7 @@ from . import render
 from .context import GenContext
 from .writer import Frame, Instance, mask_bbox, project_points
 
-__all__ = ["rendered_frame", "test_frame", "blend_over", "bbox_obj"]
+__all__ = ["rendered_frame", "test_frame", "val_frame", "blend_over", "bbox_obj"]
 
 
 def blend_over(fg: np.ndarray, mask: np.ndarray, bg: np.ndarray, sigma_px: float,
@@ -83,9 +84,7 @@ def _radius(ctx: GenContext, oid: int) -> float:
     return float(np.linalg.norm(ctx.hull[oid], axis=1).max())
 
 
-def test_frame(ctx: GenContext, rng: np.random.Generator, obj_id: int | None = None, max_tries: int = 50) -> Frame:
-    """Every object of the set once, each at a fresh pose, rendered together (true occlusion) over a
-    test background. Poses whose bounding spheres intersect are redrawn, so objects never interpenetrate."""
+def _multi_object_frame(ctx: GenContext, rng: np.random.Generator, backgrounds, max_tries: int) -> Frame:
     oids = sorted(ctx.meshes)
     poses = []
     for oid in oids:
@@ -95,7 +94,20 @@ def test_frame(ctx: GenContext, rng: np.random.Generator, obj_id: int | None = N
                 break
         poses.append((oid, R, t))
     out = _render_instances(ctx, rng, poses)
-    bg = ctx.test_backgrounds.sample(rng)
+    bg = backgrounds.sample(rng)
     union = out.masks.any(axis=0)
     rgb = blend_over(out.color, union, bg, ctx.cfg.render.edge_blend_px, in_place=True)
     return Frame(rgb=rgb, K=ctx.K.copy(), instances=_instances(ctx, poses, out), depth=out.depth)
+
+
+def test_frame(ctx: GenContext, rng: np.random.Generator, obj_id: int | None = None, max_tries: int = 50) -> Frame:
+    """Every object of the set once, each at a fresh pose, rendered together (true occlusion) over a
+    test background. Poses whose bounding spheres intersect are redrawn, so objects never interpenetrate."""
+    return _multi_object_frame(ctx, rng, ctx.test_backgrounds, max_tries)
+
+
+def val_frame(ctx: GenContext, rng: np.random.Generator, obj_id: int | None = None, max_tries: int = 50) -> Frame:
+    """A frame of the val split: made as :func:`test_frame` (the same draws from ``rng``), over a val
+    background (``ctx.val_backgrounds``: the test split's held-out photos, or a procedural pool of its own)."""
+    bg = ctx.val_backgrounds if ctx.val_backgrounds is not None else ctx.test_backgrounds
+    return _multi_object_frame(ctx, rng, bg, max_tries)

@@ -14,10 +14,11 @@ OBJECTS = [
 
 
 def small_pipeline(tmp_path: Path, rendered: int = 6, fused: int = 0, test: int = 2, objects=None,
-                   name: str = "p.yaml", **sections) -> Path:
-    """Write a pipeline YAML into ``tmp_path`` and return its path."""
+                   name: str = "p.yaml", val: int = 0, **sections) -> Path:
+    """Write a pipeline YAML into ``tmp_path`` and return its path (no val split unless ``val`` > 0)."""
     data = {"seed": 5, "output": str(tmp_path / "out"), "objects": objects or OBJECTS[:2],
             "train_render": {"count": rendered}, "train_fuse": {"count": fused}, "test": {"count": test},
+            "val": {"count": val},
             "generate": {"workers": 1, "scene_size": 4, "shard_size": 2}}
     for k, v in sections.items():
         data[k] = {**data.get(k, {}), **v} if isinstance(v, dict) else v
