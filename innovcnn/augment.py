@@ -29,7 +29,8 @@ import cv2
 import numpy as np
 
 __all__ = ["AugmentConfig", "augment", "resize_affine", "reduced_grid", "sample_affine", "transform_points",
-           "warp_image", "warp_mask", "color_jitter", "random_blur"]
+           "warp_image", "warp_mask", "color_jitter", "random_blur", "zoom_affine", "mask_box",
+           "sample_zoom_affine"]
 
 _MAX_MASK_POINTS = 2048   # mask pixels used to measure how much of the object stays in view
 _CROP_TRIES = 10
@@ -184,6 +185,46 @@ def sample_affine(mask: np.ndarray, out_hw: tuple[int, int], rng: np.random.Gene
     return _translate(best_d) @ G
 
 
+def mask_box(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Centre (2,) and size (2,) in pixels of the box of a mask's nonzero pixels, in the mask's pixel grid
+    (pixel extents: a single pixel at (x, y) has centre (x, y) and size (1, 1)); None when the mask is empty."""
+    nz = cv2.findNonZero(np.ascontiguousarray(mask, dtype=np.uint8))
+    if nz is None:
+        return None
+    x, y, w, h = cv2.boundingRect(nz)
+    return np.array([x + (w - 1) / 2, y + (h - 1) / 2], np.float64), np.array([w, h], np.float64)
+
+
+def zoom_affine(center, size, out_hw: tuple[int, int], fill: float, theta: float = 0.0) -> np.ndarray:
+    """(3, 3) source -> output affine of a zoomed crop: the box (``center``, ``size``, source pixels) is
+    centred in the (h, w) output and scaled so that its larger side (relative to the output's) covers
+    ``fill`` of the output; ``theta`` (radians) rotates about the output centre. Without rotation the crop's
+    camera is the pinhole ``M @ K_source``."""
+    h, w = out_hw
+    size = np.maximum(np.asarray(size, np.float64), 1.0)
+    s = fill * min(w / size[0], h / size[1])
+    oc = np.array([(w - 1) / 2, (h - 1) / 2])
+    M = np.eye(3)
+    M[:2, :2] = s * np.eye(2)
+    M[:2, 2] = oc - s * np.asarray(center, np.float64)
+    return _about(oc, 1.0, theta) @ M if theta else M
+
+
+def sample_zoom_affine(mask: np.ndarray, out_hw: tuple[int, int], rng: np.random.Generator, fill: float,
+                       fill_jitter, shift: float, rotation_deg: float) -> np.ndarray | None:
+    """A training crop as :func:`zoom_affine` makes it at test time, jittered: the visible mask's box
+    (source pixels) with its centre moved by up to ``shift`` x its size, ``fill`` times a factor drawn from
+    ``fill_jitter`` and a rotation in +- ``rotation_deg``. None for an empty mask."""
+    box = mask_box(mask)
+    if box is None:
+        return None
+    c, size = box
+    c = c + rng.uniform(-shift, shift, 2) * size
+    f = fill * rng.uniform(fill_jitter[0], fill_jitter[1])
+    theta = math.radians(rng.uniform(-rotation_deg, rotation_deg)) if rotation_deg else 0.0
+    return zoom_affine(c, size, out_hw, f, theta)
+
+
 def warp_image(img: np.ndarray, M: np.ndarray, out_hw: tuple[int, int], reduction: int = 1) -> np.ndarray:
     """Warp an image (bilinear, black border) by the source -> output affine ``M`` (3, 3).
 
@@ -262,7 +303,7 @@ def random_blur(img: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -
 
 
 def augment(img: np.ndarray, mask: np.ndarray, kpts_2d: np.ndarray, rng: np.random.Generator,
-            out_hw: tuple[int, int], cfg: AugmentConfig | None, reduction: int = 1):
+            out_hw: tuple[int, int], cfg: AugmentConfig | None, reduction: int = 1, M: np.ndarray | None = None):
     """Augment one sample and bring it to the training resolution.
 
     Args:
@@ -273,6 +314,7 @@ def augment(img: np.ndarray, mask: np.ndarray, kpts_2d: np.ndarray, rng: np.rand
         out_hw: (h, w) output size.
         cfg: None or ``enable=False``: resize only, no photometric change.
         reduction: the factor ``img`` was decoded at (1, 2, 4, 8), see :func:`reduced_grid`.
+        M: (3, 3) source -> output affine to use instead of drawing one (a zoomed crop).
     Returns:
         img (h, w, 3) uint8 RGB, mask (h, w) uint8 0/1, kpts_2d (K, 2) float64 output pixels,
         M (2, 3) float64 source -> output pixels (``kpts_out = M @ [x, y, 1]``).
@@ -282,7 +324,8 @@ def augment(img: np.ndarray, mask: np.ndarray, kpts_2d: np.ndarray, rng: np.rand
     if img.shape[:2] != exp:
         raise ValueError(f"image is {img.shape[1]}x{img.shape[0]} px, expected {exp[1]}x{exp[0]} "
                          f"(mask {W0}x{H0} px at reduction {reduction})")
-    M = sample_affine(mask, out_hw, rng, cfg)
+    if M is None:
+        M = sample_affine(mask, out_hw, rng, cfg)
     out_img = warp_image(img, M, out_hw, reduction)
     out_mask = warp_mask(mask, M, out_hw)
     out_kpts = transform_points(M, kpts_2d)

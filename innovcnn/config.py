@@ -1,51 +1,85 @@
 """innovcnn's sections of the pipeline file: ``pvnet``, ``innov`` and ``evaluate``.
 
 Parsed with datagen's typed loader, so unknown keys and wrong types are errors naming the key and file.
-Defaults follow the paper (Adam 1e-3 x 0.85 every 10 epochs down to 1e-5, batch 64, 50 epochs, a quarter of
-640x480; T = 2 updates with alpha = 0.6 and gamma = 10 in training; alpha = 0.01 at test time).
+Defaults: PVNet follows clean-pvnet (Adam 1e-3 halved every 20 epochs, batch 32, 240 epochs); the Innovation CNN
+follows the paper (Adam 1e-3 x 0.85 every 10 epochs down to 1e-5, batch 64, 50 epochs; T = 2 updates with
+alpha = 0.6 and gamma = 10); both at a quarter of 640x480; alpha = 0.01 at test time. With ``max_steps`` the
+schedule is compressed into the step budget so that the learning rate reaches ``lr_min`` at the last step.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Optional
 
 from datagen.config import ConfigError, PipelineConfig, from_dict
 
 from .augment import AugmentConfig
+from .precision import PRECISIONS
 
-__all__ = ["PVNetTrainConfig", "InnovTrainConfig", "EvaluateConfig", "load_sections",
-           "learning_rate"]
+__all__ = ["PVNetTrainConfig", "InnovTrainConfig", "EvaluateConfig", "ZoomConfig", "load_sections",
+           "learning_rate", "LR_SCHEDULES"]
+
+LR_SCHEDULES = ("paper", "step", "halve", "cosine")
+
+
+@dataclass
+class ZoomConfig:
+    """The zoomed-in second pass: a crop around the object, scaled so that the object's box fills ``fill`` of
+    the training size, then the same network again (trained on such crops with probability ``prob``).
+
+    prob: fraction of training samples that are zoomed crops (0: off, one full-frame pass at test time).
+    fill: the larger side of the object's visible box as a fraction of the output side it is matched to.
+    fill_jitter: [min, max] factor on ``fill`` in training (the test-time box comes from a predicted mask).
+    shift: crop-centre jitter in training, uniform in +- shift x the box size.
+    """
+    prob: float = 0.0
+    fill: float = 0.7
+    fill_jitter: list = field(default_factory=lambda: [0.8, 1.2])
+    shift: float = 0.1
 
 
 @dataclass
 class PVNetTrainConfig:
-    epochs: int = 50
-    batch_size: int = 64
+    epochs: int = 240
+    batch_size: int = 32
     lr: float = 1e-3
-    lr_schedule: str = "paper"         # paper: x lr_gamma every lr_step epochs, floor lr_min; halve: x0.5 every 20
+    # paper / step: x lr_gamma every lr_step epochs, floor lr_min; halve: x0.5 every lr_step epochs;
+    # cosine: to lr_min over the run. With max_steps every schedule ends at lr_min at the last step.
+    lr_schedule: str = "halve"
     lr_gamma: float = 0.85
-    lr_step: int = 10
+    lr_step: int = 20
     lr_min: float = 1e-5
+    warmup_steps: int = 0              # linear warm-up from lr / 10 over this many steps
     height: int = 120                  # training resolution (a quarter of 640x480)
     width: int = 160
     splits: list = field(default_factory=lambda: ["train_render", "train_fuse"])
     objects: list = field(default_factory=list)   # object ids to train; empty: every object of the pipeline
     num_workers: int = 2
-    val_every: int = 5                 # epochs; 0: never (validation is logged, never used to pick a model)
+    val_every: int = 5                 # epochs; 0: never. Validation reads the `val` split (never `test`)
+    val_every_steps: int = 0           # also validate every this many steps (0: off)
     val_images: int = 64
+    val_pose: bool = True              # validation also votes, solves PnP and scores ADD(-S) (PVNet)
+    select_best: bool = False          # keep the checkpoint of the best val ADD(-S) AUC as best.pt
     max_steps: int = 0                 # stop after this many optimiser steps in all (0: epochs decide)
     device: str = "auto"               # auto | cpu | cuda
-    amp: bool = True                   # mixed precision on CUDA
-    backbone_weights: Optional[str] = None   # a torchvision resnet18 state_dict file (nothing is downloaded)
+    precision: str = "auto"            # auto | fp32 | bf16 | fp16 (autocast; losses and voting stay fp32)
+    channels_last: Optional[bool] = None   # None: auto (on for CPU and CUDA)
+    backbone_weights: Optional[str] = None   # a torchvision resnet18 state_dict file, or imagenet (torch hub cache)
     seed: int = 0
     net_width: float = 1.0             # channel multiplier (1.0 is the paper's net; small only for CPU tests)
     log_every: int = 20                # steps between metrics.jsonl lines
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    zoom: ZoomConfig = field(default_factory=ZoomConfig)
 
 
 @dataclass
 class InnovTrainConfig(PVNetTrainConfig):
+    epochs: int = 50
+    batch_size: int = 64
+    lr_schedule: str = "paper"
+    lr_step: int = 10
     init: str = "pvnet"                # pvnet: X(0) from the frozen PVNet; gt_noise: true field of noisy keypoints
     noise: float = 0.01                # gt_noise: keypoint noise as a fraction of the image diagonal
     T: int = 2                         # updates per batch
@@ -75,6 +109,8 @@ class EvaluateConfig:
     pnp: str = "uncertainty"           # uncertainty | iterative | epnp
     seed: int = 0
     test_targets: Optional[str] = None  # BOP test_targets_bop19.json for real splits
+    precision: str = "auto"            # of the networks at test time (voting and PnP stay fp32)
+    zoom: bool = True                  # the zoomed second pass when the PVNet was trained with zoom.prob > 0
 
 
 def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
@@ -83,8 +119,18 @@ def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
     inn = from_dict(InnovTrainConfig, cfg.innov, where, prefix="innov.")
     ev = from_dict(EvaluateConfig, cfg.evaluate, where, prefix="evaluate.")
     for name, c in (("pvnet", pv), ("innov", inn)):
-        if c.lr_schedule not in ("paper", "halve"):
-            raise ConfigError(f"{where}: '{name}.lr_schedule' must be 'paper' or 'halve', got {c.lr_schedule!r}")
+        if c.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"{where}: '{name}.lr_schedule' must be one of {', '.join(LR_SCHEDULES)}, "
+                              f"got {c.lr_schedule!r}")
+        if c.precision not in PRECISIONS:
+            raise ConfigError(f"{where}: '{name}.precision' must be one of {', '.join(PRECISIONS)}, "
+                              f"got {c.precision!r}")
+        if not 0 <= c.zoom.prob <= 1 or not 0 < c.zoom.fill <= 1 or c.zoom.shift < 0 or \
+                len(c.zoom.fill_jitter) != 2 or not 0 < c.zoom.fill_jitter[0] <= c.zoom.fill_jitter[1]:
+            raise ConfigError(f"{where}: '{name}.zoom' needs prob in [0, 1], fill in (0, 1], shift >= 0 and "
+                              f"fill_jitter [min, max] with 0 < min <= max")
+        if c.lr_min <= 0 or c.lr_min > c.lr or c.warmup_steps < 0:
+            raise ConfigError(f"{where}: '{name}.lr_min' must be in (0, lr] and '{name}.warmup_steps' >= 0")
         if c.height % 8 or c.width % 8 or c.height <= 0 or c.width <= 0:
             raise ConfigError(f"{where}: '{name}.height' and '{name}.width' must be positive multiples of 8")
         if c.batch_size < 1 or c.epochs < 1:
@@ -98,11 +144,37 @@ def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
             raise ConfigError(f"{where}: '{key}' must be one of {', '.join(ok)}, got {val!r}")
     if inn.T < 1:
         raise ConfigError(f"{where}: 'innov.T' must be >= 1")
+    if ev.precision not in PRECISIONS:
+        raise ConfigError(f"{where}: 'evaluate.precision' must be one of {', '.join(PRECISIONS)}, "
+                          f"got {ev.precision!r}")
     return pv, inn, ev
 
 
-def learning_rate(c: PVNetTrainConfig, epoch: int) -> float:
-    """Learning rate of an epoch (0-based) under the configured schedule."""
-    if c.lr_schedule == "halve":
-        return c.lr * 0.5 ** (epoch // 20)
-    return max(c.lr * c.lr_gamma ** (epoch // c.lr_step), c.lr_min)
+def learning_rate(c: PVNetTrainConfig, epoch: int, step: int = 0, steps_per_epoch: int = 1) -> float:
+    """Learning rate of optimiser step ``step`` (0-based, in epoch ``epoch``) under the configured schedule.
+
+    Without ``max_steps``: paper / step multiply by ``lr_gamma`` every ``lr_step`` epochs down to ``lr_min``;
+    halve by 0.5 every ``lr_step`` epochs (floor ``lr_min``); cosine anneals from ``lr`` to ``lr_min`` over
+    ``epochs * steps_per_epoch`` steps. With ``max_steps``, the run is the budget: the step schedules drop
+    ``n`` times at evenly spaced steps, ``n`` the number of drops from ``lr`` to ``lr_min``, so that the last
+    segment runs at ``lr_min``; cosine reaches ``lr_min`` at the last step. ``warmup_steps`` ramp linearly
+    from ``lr / 10`` first."""
+    gamma = 0.5 if c.lr_schedule == "halve" else c.lr_gamma
+    if c.max_steps:
+        total = c.max_steps
+        p = min(max(step, 0) / max(total - 1, 1), 1.0)
+        if c.lr_schedule == "cosine":
+            lr = c.lr_min + (c.lr - c.lr_min) * 0.5 * (1.0 + math.cos(math.pi * p))
+        else:
+            drops = max(1, math.ceil(math.log(c.lr_min / c.lr) / math.log(gamma))) if gamma < 1 else 0
+            k = min(int(p * (drops + 1)), drops)
+            lr = max(c.lr * gamma ** k, c.lr_min)
+    elif c.lr_schedule == "cosine":
+        total = max(c.epochs * steps_per_epoch, 1)
+        p = min(max(step, 0) / max(total - 1, 1), 1.0)
+        lr = c.lr_min + (c.lr - c.lr_min) * 0.5 * (1.0 + math.cos(math.pi * p))
+    else:
+        lr = max(c.lr * gamma ** (epoch // c.lr_step), c.lr_min)
+    if c.warmup_steps and step < c.warmup_steps:
+        lr = max(lr * (0.1 + 0.9 * step / c.warmup_steps), min(c.lr_min, c.lr / 10))
+    return lr

@@ -21,6 +21,7 @@ before iterating an epoch (with ``persistent_workers=True`` the workers keep the
 from __future__ import annotations
 
 import logging
+import math
 import os
 from pathlib import Path
 
@@ -31,10 +32,11 @@ from torch.utils.data import Dataset
 
 from datagen.bop import BopError, iter_split, load_keypoints
 from datagen.targets import vector_field
-from innovcnn.augment import AugmentConfig, augment as augment_sample
+from innovcnn.augment import AugmentConfig, augment as augment_sample, sample_zoom_affine
 from innovcnn.fields import vector_field_torch as batch_vector_field  # the loader's name for it
 
 __all__ = ["DatasetError", "PoseDataset", "IMAGENET_MEAN", "IMAGENET_STD", "batch_vector_field", "normalize_image",
+           "jpeg_reduction",
            "project_points", "read_image", "read_mask", "worker_init_fn"]
 
 log = logging.getLogger(__name__)
@@ -79,6 +81,19 @@ def read_image(path: str, reduction: int = 1) -> np.ndarray:
     if img is None:
         raise DatasetError(f"image file cannot be decoded: {path}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def jpeg_reduction(path: str, src_hw: tuple[int, int], out_hw: tuple[int, int], ratio: float | None = None) -> int:
+    """The factor (1, 2, 4, 8) a JPEG of source size ``src_hw`` going to ``out_hw`` is decoded at: the largest
+    power of two dividing both sides and at most the source/output ratio (or ``ratio``); 1 for other files."""
+    if not path.lower().endswith(_JPEG_SUFFIXES):
+        return 1
+    if ratio is None:
+        ratio = min(src_hw[0] / out_hw[0], src_hw[1] / out_hw[1])
+    f = 1
+    while 2 * f <= min(ratio, 8) and src_hw[0] % (2 * f) == 0 and src_hw[1] % (2 * f) == 0:
+        f *= 2
+    return f
 
 
 def read_mask(path: str) -> np.ndarray:
@@ -126,11 +141,14 @@ class PoseDataset(Dataset):
             DataLoader workers ship through shared memory: 1.4 MB a sample at 120x160, K = 9).
         reduced_decode: decode JPEGs at 1/2, 1/4 or 1/8 size where the output is that much smaller.
         check_files: verify at construction that every image and mask file exists.
+        zoom: an :class:`innovcnn.config.ZoomConfig`; with ``prob`` > 0 (and augmentation on) that fraction
+            of samples is a zoomed crop around the instance's visible box (the evaluation's second pass),
+            decided and drawn from ``np.random.default_rng([seed, epoch, index, 1])``.
 
     A sample (dict of tensors):
 
     * ``img`` (3, h, w) float32 normalised RGB; ``img_raw`` (3, h, w) uint8 RGB with ``return_raw``;
-    * ``mask`` (h, w) int64 visible mask of the instance (0/1);
+    * ``mask`` (h, w) uint8 visible mask of the instance (0/1);
     * ``vertex`` (2K, h, w) float32 unit vectors to the keypoints inside the mask
       (:func:`datagen.targets.vector_field`; absent with ``with_vertex=False``);
     * ``kpts_2d`` (K, 2) float32 output pixels; ``kpts_3d`` (K, 3) float32 mm, model frame;
@@ -148,7 +166,7 @@ class PoseDataset(Dataset):
                  out_hw: tuple[int, int] = (120, 160), augment: AugmentConfig | None = None,
                  num_keypoints: int | None = None, seed: int = 0, min_visib_fract: float = 0.0,
                  return_raw: bool = False, reduced_decode: bool = True, check_files: bool = True,
-                 with_vertex: bool = True):
+                 with_vertex: bool = True, zoom=None):
         self.root = str(root)
         self.splits = (splits,) if isinstance(splits, str) else tuple(splits)
         self.obj_id = int(obj_id)
@@ -159,6 +177,7 @@ class PoseDataset(Dataset):
         self.return_raw = bool(return_raw)
         self.with_vertex = bool(with_vertex)
         self.reduced_decode = bool(reduced_decode)
+        self.zoom = zoom if zoom is not None and zoom.prob > 0 else None
         if self.seed < 0:
             raise DatasetError(f"seed must be >= 0, got {seed}")
         if min(self.out_hw) < 1:
@@ -273,41 +292,55 @@ class PoseDataset(Dataset):
                 "kpts_2d": self._kpts[index].copy(), "K": self._K[index].copy(), "R_m2c": self._R[index].copy(),
                 "t_m2c": self._t[index].copy()}
 
-    def decode_reduction(self, path: str, src_hw: tuple[int, int]) -> int:
+    def decode_reduction(self, path: str, src_hw: tuple[int, int], ratio: float | None = None) -> int:
         """The factor (1, 2, 4, 8) an image file of source size ``src_hw`` is decoded at: the largest power
-        of two dividing both sides and at most the source/output ratio; 1 for non-JPEG files."""
-        if not self.reduced_decode or not path.lower().endswith(_JPEG_SUFFIXES):
+        of two dividing both sides and at most the source/output ratio (or ``ratio``, the shrink of a
+        zoomed crop); 1 for non-JPEG files."""
+        if not self.reduced_decode:
             return 1
-        ratio = min(src_hw[0] / self.out_hw[0], src_hw[1] / self.out_hw[1])
-        f = 1
-        while 2 * f <= min(ratio, 8) and src_hw[0] % (2 * f) == 0 and src_hw[1] % (2 * f) == 0:
-            f *= 2
-        return f
+        return jpeg_reduction(path, src_hw, self.out_hw, ratio)
 
-    def load(self, index: int, rng: np.random.Generator | None = None):
+    def load(self, index: int, rng: np.random.Generator | None = None, epoch: int | None = None):
         """Decode and augment sample ``index`` (numpy): img (h, w, 3) uint8 RGB, mask (h, w) uint8,
-        kpts_2d (K, 2) px, M (2, 3) source -> output. ``rng`` defaults to the (seed, epoch, index) stream."""
+        kpts_2d (K, 2) px, M (2, 3) source -> output. ``rng`` defaults to the (seed, epoch, index) stream,
+        ``epoch`` to the one :meth:`set_epoch` chose."""
+        epoch = self.epoch if epoch is None else int(epoch)
         if rng is None:
-            rng = np.random.default_rng([self.seed, self.epoch, int(index)])
+            rng = np.random.default_rng([self.seed, epoch, int(index)])
         rgb_file = str(self._rgb[index])
         mask = read_mask(str(self._mask[index]))
-        f = self.decode_reduction(rgb_file, mask.shape)
+        M = None
+        if self.zoom is not None and self.augment is not None and self.augment.enable:
+            zr = np.random.default_rng([self.seed, epoch, int(index), 1])
+            if zr.random() < self.zoom.prob:
+                z = self.zoom
+                M = sample_zoom_affine(mask, self.out_hw, zr, z.fill, z.fill_jitter, z.shift,
+                                       self.augment.rotation_deg)
+        if M is None:
+            f = self.decode_reduction(rgb_file, mask.shape)
+        else:
+            f = self.decode_reduction(rgb_file, mask.shape, 1.0 / math.sqrt(abs(np.linalg.det(M[:2, :2]))))
         img = read_image(rgb_file, f)
         exp = (-(-mask.shape[0] // f), -(-mask.shape[1] // f))
         if img.shape[:2] != exp:
             raise DatasetError(f"image {rgb_file} is {img.shape[1] * f}x{img.shape[0] * f} px, its mask "
                                f"{self._mask[index]} is {mask.shape[1]}x{mask.shape[0]} px")
-        return augment_sample(img, mask, self._kpts[index], rng, self.out_hw, self.augment, reduction=f)
+        return augment_sample(img, mask, self._kpts[index], rng, self.out_hw, self.augment, reduction=f, M=M)
 
-    def __getitem__(self, index: int) -> dict:
+    def __getitem__(self, index) -> dict:
+        """Sample ``index`` of the current epoch, or of epoch e for a key ``(e, index)`` (what a persistent
+        DataLoader's workers are given, see :class:`innovcnn.train._EpochBatches`)."""
+        epoch = self.epoch
+        if isinstance(index, tuple):
+            epoch, index = index
         index = int(index)
         if not 0 <= index < len(self):
             raise IndexError(f"sample {index} out of range (dataset has {len(self)})")
-        img, mask, kpts, M = self.load(index)
+        img, mask, kpts, M = self.load(index, epoch=epoch)
         A = np.vstack([M, [0.0, 0.0, 1.0]])
         out = {
             "img": torch.from_numpy(normalize_image(img)),
-            "mask": torch.from_numpy(mask.astype(np.int64)),
+            "mask": torch.from_numpy(mask.astype(np.uint8)),
             "kpts_2d": torch.from_numpy(kpts.astype(np.float32)),
             "kpts_3d": torch.from_numpy(self.kpts_3d.astype(np.float32)),
             "K": torch.from_numpy((A @ self._K[index]).astype(np.float32)),

@@ -6,15 +6,19 @@ are used only to score. SD is measured over the predicted mask against the true 
 keypoints (which is defined at every pixel), so it needs no true mask either.
 
 Per image the result is a dict: ``ok`` (pose found), ``reason`` (why not), ``add`` (mm, ADD or ADD-S as
-the object's symmetry says), ``proj`` (px, at the source resolution), ``add_ok``, ``proj_ok``, ``sd``.
+the object's symmetry says), ``proj`` (px, at the source resolution), ``add_ok``, ``proj_ok``, ``sd``,
+``kpt_err`` (mean voted-keypoint error, px at the network's resolution: of the crop in a zoomed pass) and
+``kpt_err_src`` (the same in source pixels).
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -22,7 +26,9 @@ from datagen import bop
 
 from . import metrics as M
 from .config import EvaluateConfig
-from .data import PoseDataset
+from .augment import transform_points, warp_image, zoom_affine
+from .data import PoseDataset, normalize_image, read_image
+from .precision import resolve_precision
 from .fields import normalize_field, vector_field_torch
 from .pnp import PnPError, solve_pnp
 from .refine import network_innovation, refine
@@ -32,7 +38,7 @@ from .voting import ransac_voting, voting_failures
 log = logging.getLogger(__name__)
 
 __all__ = ["ObjectModel", "load_object_model", "pose_from_field", "score_pose", "evaluate_object",
-           "EvaluationError"]
+           "evaluate_models", "load_models", "LoadedModels", "zoom_affines", "EvaluationError"]
 
 
 class EvaluationError(ValueError):
@@ -145,6 +151,100 @@ def _source_K(sample_K: torch.Tensor, affine: torch.Tensor) -> np.ndarray:
     return np.linalg.solve(A, sample_K.cpu().double().numpy())
 
 
+def _largest_component_box(mask: np.ndarray):
+    """Centre and size (pixels) of the box of the largest 8-connected component of a (h, w) bool mask."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    x, y, w, h = (float(v) for v in stats[k, :4])
+    return np.array([x + (w - 1) / 2, y + (h - 1) / 2]), np.array([w, h])
+
+
+def zoom_affines(pmask: torch.Tensor, affines: list, out_hw: tuple[int, int], fill: float) -> list:
+    """The second pass's source -> crop affines (3, 3): the box of the largest component of each first-pass
+    mask (B, h, w), taken back to source pixels through that pass's affine, zoomed as in training
+    (:func:`innovcnn.augment.zoom_affine`); an empty mask keeps the first pass's affine."""
+    out = []
+    masks = pmask.cpu().numpy()
+    for b, A1 in enumerate(affines):
+        box = _largest_component_box(masks[b])
+        if box is None:
+            out.append(A1)
+            continue
+        c, size = box
+        A1i = np.linalg.inv(A1)
+        c_src = A1i[:2, :2] @ c + A1i[:2, 2]
+        size_src = size / np.sqrt(abs(np.linalg.det(A1[:2, :2])))
+        out.append(zoom_affine(c_src, size_src, out_hw, fill))
+    return out
+
+
+def _kpt_error(kpts: np.ndarray, gt: np.ndarray) -> float:
+    """Mean distance (px) of the voted keypoints that voting placed (non-NaN) to the true ones."""
+    d = np.linalg.norm(np.asarray(kpts, np.float64) - np.asarray(gt, np.float64), axis=1)
+    d = d[np.isfinite(d)]
+    return float(d.mean()) if len(d) else float("nan")
+
+
+@dataclass
+class LoadedModels:
+    """What evaluation runs: the PVNet (eval mode on ``device``), its training resolution and zoom, and
+    optionally an Innovation CNN; ``precision`` is the networks' autocast."""
+    pvnet: torch.nn.Module
+    out_hw: tuple
+    zoom_fill: float | None
+    num_keypoints: int
+    device: torch.device
+    precision: object
+    innov: torch.nn.Module | None = None
+
+
+def load_models(pvnet_ckpt, ev: EvaluateConfig, innov_ckpt=None, device: str | None = None) -> LoadedModels:
+    """Load the PVNet (and Innovation CNN) checkpoints for evaluation."""
+    dev = resolve_device(device or ev.device)
+    pobj = load_checkpoint(pvnet_ckpt, "pvnet")
+    tcfg = pobj["meta"]["train_config"]
+    prec = resolve_precision(ev.precision, dev)
+    pvnet = prec.prepare(model_from_checkpoint(pobj, dev))
+    zoom = tcfg.get("zoom") or {}
+    fill = float(zoom["fill"]) if ev.zoom and float(zoom.get("prob", 0.0)) > 0 else None
+    innov = None
+    K = int(pobj["meta"]["num_keypoints"])
+    if innov_ckpt is not None:
+        iobj = load_checkpoint(innov_ckpt, "innov")
+        if int(iobj["meta"]["num_keypoints"]) != K:
+            raise EvaluationError(f"{innov_ckpt}: {iobj['meta']['num_keypoints']} keypoints, the PVNet {K}")
+        innov = prec.prepare(model_from_checkpoint(iobj, dev))
+    return LoadedModels(pvnet=pvnet, out_hw=(int(tcfg["height"]), int(tcfg["width"])), zoom_fill=fill,
+                        num_keypoints=K, device=dev, precision=prec, innov=innov)
+
+
+def pvnet_outputs(models: LoadedModels, img: torch.Tensor) -> dict:
+    """PVNet's outputs in fp32 for a (B, 3, h, w) batch, the net under the models' precision."""
+    with models.precision.autocast():
+        o = models.pvnet(models.precision.input(img))
+    return {k: v.float() for k, v in o.items()}
+
+
+def pvnet_passes(models: LoadedModels, img: torch.Tensor, A1: list, sources) -> tuple:
+    """PVNet's first pass on ``img`` (B, 3, h, w), the whole images brought to the training size by the
+    source -> output affines ``A1`` (3, 3), and with a zoomed PVNet the second pass on crops of the
+    full-resolution images that ``sources()`` returns (B x (H0, W0, 3) uint8 RGB; called only then).
+    Returns (image batch of the last pass, its outputs, its mask (B, h, w) bool, its affines A2, the
+    sources or None)."""
+    out = pvnet_outputs(models, img)
+    pmask = out["seg"].argmax(1) > 0
+    if models.zoom_fill is None:
+        return img, out, pmask, A1, None
+    A2 = zoom_affines(pmask, A1, models.out_hw, models.zoom_fill)
+    srcs = sources()
+    img = torch.from_numpy(np.stack([normalize_image(warp_image(src, A, models.out_hw))
+                                     for src, A in zip(srcs, A2)])).to(img.device)
+    out = pvnet_outputs(models, img)
+    return img, out, out["seg"].argmax(1) > 0, A2, srcs
+
+
 @torch.no_grad()
 def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: EvaluateConfig,
                     innov_ckpt: str | Path | None = None, device: str | None = None,
@@ -154,28 +254,30 @@ def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: E
     ``mask_override`` (tests only): a callable (sample) -> mask that replaces the *true* mask of a sample;
     results must not change with it, since inference never reads the true mask.
     Returns {"obj_id", "images", "pvnet": [per-image], "innov": [per-image] or None, "curve": {...}}."""
-    from tqdm import tqdm
-    dev = resolve_device(device or ev.device)
-    pobj = load_checkpoint(pvnet_ckpt, "pvnet")
-    pvnet = model_from_checkpoint(pobj, dev)
-    tcfg = pobj["meta"]["train_config"]
-    out_hw = (int(tcfg["height"]), int(tcfg["width"]))
+    models = load_models(pvnet_ckpt, ev, innov_ckpt, device)
     obj = load_object_model(root, obj_id)
-    ds = PoseDataset(root, splits=(ev.split,), obj_id=obj_id, out_hw=out_hw, augment=None, return_raw=True,
-                     num_keypoints=int(pobj["meta"]["num_keypoints"]))
-    innov = None
-    if innov_ckpt is not None:
-        iobj = load_checkpoint(innov_ckpt, "innov")
-        if int(iobj["meta"]["num_keypoints"]) != ds.num_keypoints:
-            raise EvaluationError(f"{innov_ckpt}: {iobj['meta']['num_keypoints']} keypoints, the data has "
-                                  f"{ds.num_keypoints}")
-        innov = model_from_checkpoint(iobj, dev)
+    ds = PoseDataset(root, splits=(ev.split,), obj_id=obj_id, out_hw=models.out_hw, augment=None,
+                     num_keypoints=models.num_keypoints)
     order = target_indices(ds, obj_id, ev.test_targets)
     if ev.max_images:
         order = order[:ev.max_images]
-    n = len(order)
-    if n == 0:
+    if not order:
         raise EvaluationError(f"{root}: no test images of object {obj_id} in split '{ev.split}'")
+    return evaluate_models(models, ds, order, obj, ev, overlay_dir=overlay_dir, mask_override=mask_override,
+                           progress=progress)
+
+
+@torch.no_grad()
+def evaluate_models(models: LoadedModels, ds: PoseDataset, order: list, obj: ObjectModel, ev: EvaluateConfig,
+                    overlay_dir: str | Path | None = None, mask_override=None, progress: bool = True) -> dict:
+    """The evaluation of :func:`evaluate_object` on samples ``order`` of ``ds`` with loaded models.
+
+    First pass: PVNet on the whole image at its training size. With a zoomed PVNet (``zoom_fill``), a second
+    pass on a crop of the full-resolution image around the first pass's mask (the crop's camera is
+    ``A @ K_source``, a pinhole matrix); voting, PnP and the Innovation CNN's refinement run on that pass."""
+    from tqdm import tqdm
+    dev, prec, innov = models.device, models.precision, models.innov
+    n = len(order)
     first = ds[order[0]]
     M.check_units(obj.pts, first["t_m2c"].numpy(), obj.diameter)
     res_pv, res_in, overlays = [], [], []
@@ -183,43 +285,67 @@ def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: E
     record_ts = set(range(0, ev.t_max + 1, max(1, ev.record_every))) | set(overlay_ts)
     curve = {"t": sorted(record_ts), "sd": {t: [] for t in record_ts}, "add_ok": {t: [] for t in record_ts},
              "add": {t: [] for t in record_ts}}
-    bar = tqdm(total=n, desc=f"evaluate obj {obj_id}", unit="img", disable=not progress)
+
+    bar = tqdm(total=n, desc=f"evaluate obj {obj.obj_id}", unit="img", disable=not progress)
     for s0 in range(0, n, ev.batch_size):
+        t_batch = time.perf_counter()
         samples = [ds[i] for i in order[s0:s0 + ev.batch_size]]
+        infos = [ds.info(int(s["index"])) for s in samples]
         if mask_override is not None:
             for s in samples:
                 s["mask"] = mask_override(s)
         img = torch.stack([s["img"] for s in samples]).to(dev)
-        kpts_gt = torch.stack([s["kpts_2d"] for s in samples]).to(dev)
-        K_out = [s["K"].double().numpy() for s in samples]
         K_src = [_source_K(s["K"], s["affine"]) for s in samples]
         gts = [(s["R_m2c"].double().numpy(), s["t_m2c"].double().numpy()) for s in samples]
-        out = pvnet(img)
-        pmask = out["seg"].argmax(1) > 0
-        X0 = normalize_field(out["vertex"].float()) * pmask.unsqueeze(1)
+        A1 = [np.vstack([s["affine"].double().numpy(), [0.0, 0.0, 1.0]]) for s in samples]
+        cache: dict = {}
+        img, out, pmask, A2, srcs = pvnet_passes(
+            models, img, A1, lambda: [cache.setdefault(w["rgb"], read_image(w["rgb"])) for w in infos])
+        K_out = [A @ K for A, K in zip(A2, K_src)]
+        kpts_np = [transform_points(A, w["kpts_2d"]) for A, w in zip(A2, infos)]
+        kpts_gt = torch.from_numpy(np.stack(kpts_np)).float().to(dev)
+        scale = [float(np.sqrt(abs(np.linalg.det(A[:2, :2])))) for A in A2]
+        X0 = normalize_field(out["vertex"]) * pmask.unsqueeze(1)
         poses0 = pose_from_field(pmask, X0, obj.kpts_3d, K_out, ev, voting_generator(dev, ev.seed, s0, 0))
         sd0 = _sd(X0, pmask, kpts_gt)
+
+        def row(b, p, sd, score, seconds):
+            ke = _kpt_error(p["kpts_2d"], kpts_np[b])
+            return {"index": int(samples[b]["index"]), "scene_id": infos[b]["scene_id"], "im_id": infos[b]["im_id"],
+                    "reason": p["reason"], "sd": float(sd), **score, "kpt_err": ke, "kpt_err_src": ke / scale[b],
+                    "R": p["R"], "t": p["t"], "time_s": seconds}
+
+        t_pv = (time.perf_counter() - t_batch) / len(samples)
         for b, p in enumerate(poses0):
-            r = {"index": int(samples[b]["index"]), "reason": p["reason"], "sd": float(sd0[b]),
-                 **score_pose(p["R"], p["t"], *gts[b], K_src[b], obj), "R": p["R"], "t": p["t"]}
-            res_pv.append(r)
+            res_pv.append(row(b, p, sd0[b], score_pose(p["R"], p["t"], *gts[b], K_src[b], obj), t_pv))
+        posesT = poses0
         if innov is not None:
-            curve_batch = {}
+            curve_batch, curve_batch_time = {}, []
 
             def on_iter(t, X, active):
-                if t not in record_ts:
+                if t not in record_ts or t == 0:
+                    if t == 0:
+                        curve_batch[0] = (sd0, [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj)
+                                                for b, q in enumerate(poses0)], poses0)
                     return
+                t_cb0 = time.perf_counter()
                 sds = _sd(X, pmask, kpts_gt)
                 poses = (pose_from_field(pmask, X, obj.kpts_3d, K_out, ev, voting_generator(dev, ev.seed, s0, t))
                          if t else poses0)
                 curve_batch[t] = (sds, [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj)
                                         for b, q in enumerate(poses)], poses)
+                curve_batch_time.append(time.perf_counter() - t_cb0)
 
-            rr = refine(X0, pmask, network_innovation(innov, img), alpha=ev.alpha, t_max=ev.t_max, tol=ev.tol,
-                        callback=on_iter)
+            t_ref = time.perf_counter()
+            rr = refine(X0, pmask, network_innovation(innov, prec.input(img), prec), alpha=ev.alpha,
+                        t_max=ev.t_max, tol=ev.tol, callback=on_iter)
+            t_cb = sum(curve_batch_time)
             posesT = pose_from_field(pmask, rr.X, obj.kpts_3d, K_out, ev, voting_generator(dev, ev.seed, s0, ev.t_max))
+            t_ref_end = time.perf_counter() - t_cb
             sdT = _sd(rr.X, pmask, kpts_gt)
             scoresT = [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj) for b, q in enumerate(posesT)]
+            # PVNet's time plus the refinement's (the curve's extra voting at recorded t left out)
+            t_in = t_pv + (t_ref_end - t_ref) / len(samples)
             for t in sorted(record_ts):
                 # the callback ran at every t until all images stopped; later t keep the final state
                 sds, scores, _ = curve_batch.get(t, (sdT, scoresT, posesT))
@@ -227,30 +353,33 @@ def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: E
                 curve["add_ok"][t] += [bool(sc["add_ok"]) for sc in scores]
                 curve["add"][t] += [sc["add"] for sc in scores]
             for b, p in enumerate(posesT):
-                r = {"index": int(samples[b]["index"]), "reason": p["reason"], "sd": float(sdT[b]),
-                     "iterations": int(rr.iterations[b]), "converged": bool(rr.converged[b]),
-                     **scoresT[b], "R": p["R"], "t": p["t"]}
+                r = row(b, p, sdT[b], scoresT[b], t_in)
+                r.update(iterations=int(rr.iterations[b]), converged=bool(rr.converged[b]))
                 res_in.append(r)
-            if overlay_dir is not None and len(overlays) < ev.overlays:
-                for b in range(len(samples)):
-                    if len(overlays) >= ev.overlays:
-                        break
-                    steps = [(t, curve_batch.get(t, (None, None, posesT))[2][b]) for t in overlay_ts]
-                    overlays.append((samples[b], K_out[b], gts[b], steps))
-        elif overlay_dir is not None and len(overlays) < ev.overlays:
+        if overlay_dir is not None and len(overlays) < ev.overlays:
             for b in range(len(samples)):
-                if len(overlays) < ev.overlays:
-                    overlays.append((samples[b], K_out[b], gts[b], [(0, poses0[b])]))
+                if len(overlays) >= ev.overlays:
+                    break
+                src = srcs[b] if srcs is not None else read_image(infos[b]["rgb"])
+                if innov is not None:
+                    steps = [(t, curve_batch.get(t, (None, None, posesT))[2][b]) for t in overlay_ts]
+                else:
+                    steps = [(0, poses0[b])]
+                overlays.append({"image": src, "K": K_src[b], "gt": gts[b], "steps": steps,
+                                 "kpts": [(t, transform_points(np.linalg.inv(A2[b]), q["kpts_2d"]))
+                                          for t, q in steps],
+                                 "kpts_gt": infos[b]["kpts_2d"]})
         bar.update(len(samples))
     bar.close()
     if overlay_dir is not None:
         from .report import write_overlays
-        write_overlays(overlays, obj, Path(overlay_dir), obj_id)
+        write_overlays(overlays, obj, Path(overlay_dir), obj.obj_id)
     summary_curve = None
     if innov is not None:
         ts = sorted(record_ts)
         summary_curve = {"t": ts, "rho": [ev.alpha * t for t in ts],
                          "sd": [float(np.nanmean(curve["sd"][t])) for t in ts],
                          "add_acc": [100.0 * float(np.mean(curve["add_ok"][t])) for t in ts]}
-    return {"obj_id": obj_id, "images": n, "symmetric": obj.symmetric, "diameter": obj.diameter,
+    return {"obj_id": obj.obj_id, "images": n, "symmetric": obj.symmetric, "diameter": obj.diameter,
+            "zoom": models.zoom_fill is not None,
             "pvnet": res_pv, "innov": res_in if innov is not None else None, "curve": summary_curve}

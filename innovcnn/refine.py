@@ -32,10 +32,14 @@ class RefineResult:
     innov_norm: list = field(default_factory=list)   # per iteration, (B,) mean |F| over the mask
 
 
-def network_innovation(net: torch.nn.Module, img: Tensor) -> Callable[[Tensor], Tensor]:
-    """F(X) = net(img, X)["innov"] for a fixed image batch."""
+def network_innovation(net: torch.nn.Module, img: Tensor, precision=None) -> Callable[[Tensor], Tensor]:
+    """F(X) = net(img, X)["innov"] for a fixed image batch, in fp32 (the net runs under ``precision``'s
+    autocast, an :class:`innovcnn.precision.Precision`, when given)."""
     def F(X: Tensor) -> Tensor:
-        return net(img, X)["innov"].float()
+        if precision is None:
+            return net(img, X)["innov"].float()
+        with precision.autocast():
+            return net(img, precision.input(X))["innov"].float()
     return F
 
 

@@ -17,13 +17,38 @@ from datagen.writer import project_points
 
 log = logging.getLogger(__name__)
 
-__all__ = ["summarize", "write_report", "write_overlays", "markdown_tables", "ablation_markdown", "plot_curves"]
+__all__ = ["summarize", "add_auc", "error_statistics", "write_report", "write_overlays", "markdown_tables", "ablation_markdown", "plot_curves"]
 
 GREEN, BLUE = (0, 200, 0), (255, 80, 0)   # BGR
 
 
 def _acc(rows: list, key: str) -> float:
     return 100.0 * float(np.mean([bool(r[key]) for r in rows])) if rows else float("nan")
+
+
+AUC_MAX_D = 0.5      # the ADD(-S) accuracy curve runs over thresholds 0 .. 0.5 d
+
+
+def add_auc(errors_d: list, max_d: float = AUC_MAX_D, steps: int = 1000) -> float:
+    """Area under the ADD(-S) accuracy curve, thresholds 0 .. ``max_d`` (fractions of the diameter),
+    normalised to [0, 1]: the mean over images of max(0, 1 - e / max_d), a failed pose counting as e = inf
+    (the curve's exact area; YCB-Video papers report ADD-S AUC this way, there up to 10 cm)."""
+    e = np.asarray([np.inf if v is None else float(v) for v in errors_d], np.float64)
+    if not len(e):
+        return float("nan")
+    return float(np.mean(np.clip(1.0 - e / max_d, 0.0, 1.0)))
+
+
+def error_statistics(rows: list, diameter: float) -> dict:
+    """AUC of ADD(-S) (0 .. 0.5 d), the median ADD(-S) in mm and in d (failures count as infinite), and
+    the median voted-keypoint error in px at the network's resolution and at the source's."""
+    add = [np.inf if r.get("add") is None else float(r["add"]) for r in rows]
+    med = float(np.median(add)) if add else float("nan")
+    out = {"auc": add_auc([a / diameter for a in add]), "median_add_mm": med, "median_add_d": med / diameter}
+    for key in ("kpt_err", "kpt_err_src"):
+        v = [float(r[key]) for r in rows if r.get(key) is not None and np.isfinite(r[key])]
+        out["median_" + key] = float(np.median(v)) if v else float("nan")
+    return out
 
 
 def summarize(result: dict) -> dict:
@@ -40,10 +65,10 @@ def summarize(result: dict) -> dict:
                 fails[key] = fails.get(key, 0) + 1
         sd = [r["sd"] for r in rows if r["sd"] is not None and np.isfinite(r["sd"])]
         out[name] = {"add_s": _acc(rows, "add_ok"), "proj": _acc(rows, "proj_ok"),
-                     "sd": float(np.mean(sd)) if sd else None, "failures": fails}
+                     "sd": float(np.mean(sd)) if sd else None, "failures": fails,
+                     **error_statistics(rows, result["diameter"])}
     if "innov" in out:
-        out["improvement"] = {"add_s": out["innov"]["add_s"] - out["pvnet"]["add_s"],
-                              "proj": out["innov"]["proj"] - out["pvnet"]["proj"]}
+        out["improvement"] = {k: out["innov"][k] - out["pvnet"][k] for k in ("add_s", "proj", "auc")}
     if result.get("curve"):
         out["curve"] = result["curve"]
     return out
@@ -76,6 +101,18 @@ def markdown_tables(summaries: list, names: dict | None = None) -> str:
             avg_i = float(np.mean([s["innov"][metric] for s in summaries]))
             row += f" {_fmt(avg_i)} | {_fmt(avg_i - avg_p)} |"
         lines += [row, ""]
+    lines += ["### Errors (AUC of ADD(-S) over 0 .. 0.5 d; medians count failed poses as infinite)", "",
+              "| Object | model | ADD(-S) AUC | median ADD(-S) mm | median ADD(-S) / d | median keypoint error px "
+              "(network) | (source) |", "|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        label = names.get(s["obj_id"], str(s["obj_id"])) + ("*" if s["symmetric"] else "")
+        for name, col in (("pvnet", "PVNet"), ("innov", "PVNet + Innovation")):
+            if name in s:
+                e = s[name]
+                lines.append(f"| {label} | {col} | {_fmt(e['auc'])} | {_fmt(e['median_add_mm'])} | "
+                             f"{_fmt(e['median_add_d'])} | {_fmt(e['median_kpt_err'])} | "
+                             f"{_fmt(e['median_kpt_err_src'])} |")
+    lines.append("")
     if has_innov:
         lines += ["### State Distance (mean over PVNet's predicted mask; lower is better)", "",
                   "| Object | PVNet X(0) | after refinement | change |", "|---|---|---|---|"]
@@ -134,23 +171,32 @@ def plot_curves(summaries: list, path: Path, names: dict | None = None) -> bool:
 
 
 def write_overlays(overlays: list, obj, out_dir: Path, obj_id: int) -> list:
-    """One PNG per sample: the image at the evaluation resolution, upscaled x2, one panel per recorded
-    iteration, with the ground truth's 3D box in green and the estimate's in blue."""
+    """One PNG per sample: the test image at its full resolution, one panel per recorded iteration, with the
+    ground truth's 3D box in green, the estimate's in blue, the true keypoints as green dots and the voted
+    ones as blue crosses. ``overlays``: dicts {"image" (H, W, 3) uint8 RGB, "K" (3, 3) source camera,
+    "gt" (R, t), "steps" [(t, pose dict)], "kpts" [(t, (K, 2) voted keypoints, source px)], "kpts_gt"}."""
     out_dir.mkdir(parents=True, exist_ok=True)
     corners = box_corners(obj.info)
     paths = []
-    for i, (sample, K, (R_gt, t_gt), steps) in enumerate(overlays):
-        base = cv2.cvtColor(sample["img_raw"].permute(1, 2, 0).numpy(), cv2.COLOR_RGB2BGR)
-        s = 2
+    for i, ov in enumerate(overlays):
+        base = cv2.cvtColor(np.ascontiguousarray(ov["image"]), cv2.COLOR_RGB2BGR)
+        R_gt, t_gt = ov["gt"]
+        K = np.asarray(ov["K"], np.float64)
+        lw = max(1, round(base.shape[0] / 240))
         panels = []
-        for t, pose in steps:
-            img = cv2.resize(base, None, fx=s, fy=s, interpolation=cv2.INTER_LINEAR)
-            Ks = np.diag([s, s, 1.0]) @ np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]]) @ K
-            Ks[:2, 2] -= 0.5
-            draw_box(img, project_points(corners, R_gt, t_gt, Ks), GREEN, 1)
+        for (t, pose), (_, kp) in zip(ov["steps"], ov["kpts"]):
+            img = base.copy()
+            draw_box(img, project_points(corners, R_gt, t_gt, K), GREEN, lw)
             if pose["R"] is not None:
-                draw_box(img, project_points(corners, pose["R"], pose["t"], Ks), BLUE, 1)
-            cv2.putText(img, f"t={t}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+                draw_box(img, project_points(corners, pose["R"], pose["t"], K), BLUE, lw)
+            for x, y in np.asarray(ov["kpts_gt"], np.float64):
+                if np.isfinite(x) and np.isfinite(y):
+                    cv2.circle(img, (int(round(x)), int(round(y))), 2 * lw, GREEN, -1, cv2.LINE_AA)
+            for x, y in np.asarray(kp, np.float64):
+                if np.isfinite(x) and np.isfinite(y) and abs(x) < 1e5 and abs(y) < 1e5:
+                    cv2.drawMarker(img, (int(round(x)), int(round(y))), BLUE, cv2.MARKER_CROSS, 6 * lw, lw)
+            cv2.putText(img, f"t={t}", (8, 24 * lw), cv2.FONT_HERSHEY_SIMPLEX, 0.6 * lw, (255, 255, 255), lw,
+                        cv2.LINE_AA)
             panels.append(img)
         p = out_dir / f"obj_{obj_id:06d}_{i:03d}.png"
         cv2.imwrite(str(p), np.concatenate(panels, axis=1))

@@ -30,12 +30,14 @@ from tqdm import tqdm
 
 from datagen.config import to_dict
 
-from .config import InnovTrainConfig, PVNetTrainConfig, learning_rate
+from .config import EvaluateConfig, InnovTrainConfig, PVNetTrainConfig, learning_rate
 from .data import PoseDataset
 from .fields import normalize_field, vector_field_torch
 from .losses import innovation_loss, pvnet_loss
 from .nets.innovation import InnovationCNN
 from .nets.pvnet import PVNet
+from .nets.resnet import resolve_backbone_weights
+from .precision import Precision, resolve_precision
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +45,31 @@ __all__ = ["TrainError", "resolve_device", "save_checkpoint", "load_checkpoint",
            "run_dir", "pvnet_initial_state", "innov_step", "backward_step"]
 
 CKPT_VERSION = 1
+
+# settings that do not change the trained model: where it runs, how it is logged and validated
+RUN_NEUTRAL_KEYS = frozenset({"num_workers", "device", "log_every", "val_every", "val_every_steps", "val_images",
+                              "val_pose", "objects"})
+
+
+def config_differences(old: dict, new: dict) -> list[str]:
+    """Dotted keys whose values differ between two ``to_dict`` training configs (run-neutral keys aside)."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        if k in RUN_NEUTRAL_KEYS:
+            continue
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += [f"{k}.{d}" for d in config_differences(a, b)]
+        elif a != b:
+            out.append(f"{k} {a!r} -> {b!r}")
+    return out
+
+
+def data_digest(root: str | Path) -> str | None:
+    """sha1 of the dataset's ``dataset.yaml`` (a datagen dataset's resolved config and seed), or None."""
+    import hashlib
+    p = Path(root) / "dataset.yaml"
+    return hashlib.sha1(p.read_bytes()).hexdigest() if p.is_file() else None
 
 
 class TrainError(ValueError):
@@ -64,13 +91,16 @@ def run_dir(out: str | Path, model: str, obj_id: int) -> Path:
 # ---------------------------------------------------------------------------------------- checkpoints
 
 
-def save_checkpoint(path: Path, model: torch.nn.Module, optimizer, meta: dict) -> None:
-    """Atomic torch.save of {"model", "optimizer", "meta"}; ``meta`` holds only plain types."""
+def save_checkpoint(path: Path, model: torch.nn.Module, optimizer, meta: dict, scaler=None) -> None:
+    """Atomic torch.save of {"model", "optimizer", "meta"} (and the AMP grad scaler's state, when there is
+    one); ``meta`` holds only plain types."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     net = model.module if hasattr(model, "module") else model
     obj = {"format": "innovcnn-checkpoint", "version": CKPT_VERSION, "model": net.state_dict(),
            "optimizer": optimizer.state_dict() if optimizer is not None else {}, "meta": meta}
+    if scaler is not None:
+        obj["scaler"] = scaler.state_dict()
     tmp = path.with_name(path.name + ".tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
@@ -107,7 +137,7 @@ def model_from_checkpoint(obj: dict, device: torch.device) -> torch.nn.Module:
     meta = obj["meta"]
     cls = PVNetTrainConfig if meta["kind"] == "pvnet" else InnovTrainConfig
     fields = {f.name for f in dataclasses.fields(cls)}
-    tc = cls(**{k: v for k, v in meta["train_config"].items() if k in fields and k != "augment"})
+    tc = cls(**{k: v for k, v in meta["train_config"].items() if k in fields and k not in ("augment", "zoom")})
     net = build_model(meta["kind"], int(meta["num_keypoints"]), tc)
     try:
         net.load_state_dict(obj["model"])
@@ -119,10 +149,16 @@ def model_from_checkpoint(obj: dict, device: torch.device) -> torch.nn.Module:
 # ------------------------------------------------------------------------------------------- steps
 
 
-def pvnet_initial_state(pvnet: torch.nn.Module, img: torch.Tensor, mask: torch.Tensor | None = None):
+def pvnet_initial_state(pvnet: torch.nn.Module, img: torch.Tensor, mask: torch.Tensor | None = None,
+                        prec: Precision | None = None):
     """X(0) from PVNet: its field normalised to unit vectors and masked by ``mask`` (B, H, W), or by
-    PVNet's own predicted mask when ``mask`` is None. Returns (X0 (B, 2K, H, W), mask used (B, H, W))."""
-    out = pvnet(img)
+    PVNet's own predicted mask when ``mask`` is None; the net runs under ``prec``'s autocast when given.
+    Returns (X0 (B, 2K, H, W) float32, mask used (B, H, W))."""
+    if prec is None:
+        out = pvnet(img)
+    else:
+        with prec.autocast():
+            out = pvnet(prec.input(img))
     if mask is None:
         mask = out["seg"].argmax(1)
     m = (mask > 0).to(img.dtype).unsqueeze(1)
@@ -137,14 +173,19 @@ def gt_noise_state(mask: torch.Tensor, kpts_2d: torch.Tensor, noise: float, gene
     return vector_field_torch(mask, kpts_2d + sigma * eps)
 
 
-def innov_step(net, optimizer, img, X0, Xgt, mask, tc: InnovTrainConfig, scaler=None, amp=False) -> tuple[list, int]:
-    """The T inner updates of one batch. Returns (per-update loss dicts, optimiser steps taken)."""
+def innov_step(net, optimizer, img, X0, Xgt, mask, tc: InnovTrainConfig, scaler=None,
+               prec: Precision | None = None) -> tuple[list, int]:
+    """The T inner updates of one batch (the net under ``prec``'s autocast when given; losses in fp32).
+    Returns (per-update loss dicts, optimiser steps taken)."""
     m = mask.float().unsqueeze(1)
     X = X0 * m
     losses, steps, total = [], 0, None
     for _ in range(tc.T):
-        with torch.autocast(device_type=img.device.type, dtype=torch.float16, enabled=amp):
+        if prec is None:
             out = net(img, X)
+        else:
+            with prec.autocast():
+                out = net(prec.input(img), prec.input(X))
         loss, parts = innovation_loss(out["innov"].float(), None if out["state_rec"] is None else
                                       out["state_rec"].float(), X, Xgt, mask, gamma=tc.gamma)
         if tc.backprop == "each":
@@ -177,21 +218,33 @@ def backward_step(loss, optimizer, scaler=None):
 # ------------------------------------------------------------------------------------------ driving
 
 
-def _distributed() -> tuple[int, int]:
+def _distributed(dev: torch.device) -> tuple[int, int, torch.device]:
+    """(rank, world size, this rank's device) under torchrun (WORLD_SIZE > 1), else (0, 1, ``dev``). The device
+    asked for decides: NCCL and ``cuda:(LOCAL_RANK % device_count)`` for CUDA, gloo on the CPU."""
     ws = int(os.environ.get("WORLD_SIZE", "1"))
-    if ws > 1 and not torch.distributed.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        torch.distributed.init_process_group(backend=backend)
-        if torch.cuda.is_available():
-            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-    rank = torch.distributed.get_rank() if ws > 1 else 0
-    return rank, ws
+    if ws <= 1:
+        return 0, 1, dev
+    if dev.type == "cuda":
+        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) % max(torch.cuda.device_count(), 1))
+    if not torch.distributed.is_initialized():
+        if dev.type == "cuda":
+            torch.cuda.set_device(dev)
+        torch.distributed.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
+    return torch.distributed.get_rank(), ws, dev
+
+
+def _barrier(world: int) -> None:
+    if world > 1:
+        torch.distributed.barrier()
 
 
 def _epoch_batches(n: int, batch: int, seed: int, epoch: int, rank: int, world: int) -> list[np.ndarray]:
     """The batches of an epoch: a permutation from (seed, epoch), this rank's share, full batches only
-    (a dataset smaller than a batch gives one short batch)."""
+    (a dataset smaller than a batch gives one short batch). Under DDP the permutation is padded by wrapping
+    round (as ``DistributedSampler`` does) so that every rank gets as many samples, hence as many batches."""
     perm = np.random.default_rng([seed, epoch, 7]).permutation(n)
+    if world > 1 and n:
+        perm = np.resize(perm, -(-n // world) * world)
     perm = perm[rank::world]
     nb = len(perm) // batch
     if nb == 0:
@@ -199,76 +252,129 @@ def _epoch_batches(n: int, batch: int, seed: int, epoch: int, rank: int, world: 
     return [perm[i * batch:(i + 1) * batch] for i in range(nb)]
 
 
-def _list_collate(samples: list) -> list:
-    return samples
+def collate(samples: list) -> dict:
+    """Stack a list of samples' tensors into a batch (in the DataLoader workers, so that the main process
+    only pins and copies)."""
+    return {k: torch.stack([smp[k] for smp in samples]) for k in samples[0] if isinstance(samples[0][k], torch.Tensor)}
+
+
+class _EpochBatches:
+    """The batch sampler of a persistent DataLoader: the batches of the current epoch as lists of
+    (epoch, index) keys, so that workers started in an earlier epoch draw this epoch's augmentation."""
+
+    def __init__(self):
+        self.epoch, self.batches = 0, []
+
+    def __iter__(self):
+        for b in self.batches:
+            yield [(self.epoch, int(i)) for i in b]
+
+    def __len__(self) -> int:
+        return len(self.batches)
 
 
 class _Loader:
-    """Batches of given indices, loaded in parallel by a DataLoader over a batch-index sampler."""
+    """Collated batches of given indices: in this process (``workers`` 0), or from one DataLoader whose
+    workers persist over epochs (pinned memory on CUDA)."""
 
-    def __init__(self, ds: PoseDataset, batches: list, workers: int):
-        self.ds, self.batches, self.workers = ds, batches, workers
+    def __init__(self, ds: PoseDataset, workers: int, pin: bool):
+        self.ds, self.workers, self.sampler, self.dl = ds, workers, _EpochBatches(), None
+        if workers > 0:
+            from torch.utils.data import DataLoader
+            from .data import worker_init_fn
+            self.dl = DataLoader(ds, batch_sampler=self.sampler, num_workers=workers, collate_fn=collate,
+                                 worker_init_fn=worker_init_fn, persistent_workers=True, pin_memory=pin)
 
-    def __iter__(self):
-        if self.workers <= 0:
-            for b in self.batches:
-                yield [self.ds[int(i)] for i in b]
-            return
-        from torch.utils.data import DataLoader
-        from .data import worker_init_fn
-        dl = DataLoader(self.ds, batch_sampler=[list(map(int, b)) for b in self.batches],
-                        num_workers=self.workers, collate_fn=_list_collate, worker_init_fn=worker_init_fn,
-                        persistent_workers=False)
-        yield from dl
+    def epoch(self, epoch: int, batches: list):
+        """Iterate the collated ``batches`` (index arrays) of ``epoch``."""
+        self.sampler.epoch, self.sampler.batches = epoch, batches
+        if self.dl is None:
+            return (collate([self.ds[(epoch, int(i))] for i in b]) for b in batches)
+        return iter(self.dl)
 
 
-def _stack(samples: list, device: torch.device) -> dict:
-    """Batch the samples on ``device``; the vector-field target is computed there from the augmented mask
-    and keypoints (the loader leaves it out: it is most of a sample's bytes)."""
-    b = {k: torch.stack([s[k] for s in samples]).to(device, non_blocking=True)
-         for k in samples[0] if isinstance(samples[0][k], torch.Tensor)}
+def _stack(samples, device: torch.device) -> dict:
+    """A batch (a list of samples, or a :func:`collate`'d dict) on ``device``; the vector-field target is
+    computed there from the augmented mask and keypoints (the loader leaves it out: it is most of a sample's
+    bytes)."""
+    batch = collate(samples) if isinstance(samples, list) else samples
+    b = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
     if "vertex" not in b:
         b["vertex"] = vector_field_torch(b["mask"], b["kpts_2d"])
     return b
 
 
+def _field_cosine(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> float:
+    """Mean cosine between predicted and true unit vectors (B, 2K, H, W) over the true mask's pixels."""
+    B, C, H, W = pred.shape
+    p = normalize_field(pred.float()).view(B, C // 2, 2, H, W)
+    g = gt.float().view(B, C // 2, 2, H, W)
+    cos = (p * g).sum(2)                                   # (B, K, H, W)
+    m = (mask > 0).unsqueeze(1).expand_as(cos)
+    return float(cos[m].mean()) if bool(m.any()) else float("nan")
+
+
 @torch.no_grad()
-def validate(kind: str, model, pvnet, data_root, obj_id: int, tc, dev: torch.device) -> dict | None:
-    """Loss (and for PVNet the mask IoU) on up to ``val_images`` images of the test split. Logged only:
-    a model is never chosen by it."""
+def validate(kind: str, model, pvnet, data_root, obj_id: int, tc, dev: torch.device,
+             prec: Precision | None = None) -> dict | None:
+    """Validation on up to ``val_images`` images of the ``val`` split (never ``test``; None when the dataset
+    has no ``val``): the loss, and for PVNet the mask IoU, the field cosine and, with ``val_pose``, ADD(-S),
+    its AUC and the median keypoint error through the evaluation's own path (zoomed pass included)."""
     root = Path(data_root)
-    if not (root / "test").is_dir():
+    if not (root / "val").is_dir():
         return None
+    net = model.module if hasattr(model, "module") else model
     try:
-        ds = PoseDataset(root, splits=("test",), obj_id=obj_id, out_hw=(tc.height, tc.width), augment=None,
+        ds = PoseDataset(root, splits=("val",), obj_id=obj_id, out_hw=(tc.height, tc.width), augment=None,
                          with_vertex=False)
     except ValueError:
         return None
     idx = np.arange(min(len(ds), tc.val_images))
     if not len(idx):
         return None
-    was = model.training
-    model.eval()
-    losses, inter, union = [], 0, 0
+    prec = prec or resolve_precision("fp32", dev)
+    was = net.training
+    net.eval()
+    losses, inter, union, cosines = [], 0, 0, []
     for chunk in np.array_split(idx, max(1, len(idx) // tc.batch_size)):
         b = _stack([ds[int(i)] for i in chunk], dev)
         if kind == "pvnet":
-            out = model(b["img"])
+            with prec.autocast():
+                out = net(prec.input(b["img"]))
+            out = {k: v.float() for k, v in out.items()}
             losses.append(float(pvnet_loss(out, b["mask"], b["vertex"])[0]))
             pred = out["seg"].argmax(1) > 0
             gt = b["mask"] > 0
             inter += int((pred & gt).sum())
             union += int((pred | gt).sum())
+            cosines.append(_field_cosine(out["vertex"], b["vertex"], b["mask"]))
         else:
-            X0 = pvnet_initial_state(pvnet, b["img"], b["mask"])[0] if pvnet is not None else \
+            X0 = pvnet_initial_state(pvnet, b["img"], b["mask"], prec)[0] if pvnet is not None else \
                 gt_noise_state(b["mask"], b["kpts_2d"], tc.noise, torch.Generator().manual_seed(0))
-            out = model(b["img"], X0)
+            with prec.autocast():
+                out = net(prec.input(b["img"]), prec.input(X0))
+            out = {k: (None if v is None else v.float()) for k, v in out.items()}
             losses.append(float(innovation_loss(out["innov"], out["state_rec"], X0, b["vertex"], b["mask"],
                                                 gamma=tc.gamma)[0]))
-    model.train(was)
     res = {"loss": float(np.mean(losses)), "images": int(len(idx))}
     if kind == "pvnet":
         res["mask_iou"] = inter / union if union else 0.0
+        res["field_cos"] = float(np.nanmean(cosines))
+        if tc.val_pose:
+            from .evaluate import LoadedModels, evaluate_models, load_object_model
+            from .report import error_statistics
+            models = LoadedModels(pvnet=net, out_hw=(tc.height, tc.width),
+                                  zoom_fill=tc.zoom.fill if tc.zoom.prob > 0 else None,
+                                  num_keypoints=ds.num_keypoints, device=dev, precision=prec)
+            obj = load_object_model(root, obj_id)
+            ev = EvaluateConfig(split="val", batch_size=tc.batch_size)
+            r = evaluate_models(models, ds, [int(i) for i in idx], obj, ev, progress=False)
+            rows = r["pvnet"]
+            st = error_statistics(rows, obj.diameter)
+            res.update(add_s=100.0 * float(np.mean([x["add_ok"] for x in rows])),
+                       proj=100.0 * float(np.mean([x["proj_ok"] for x in rows])),
+                       auc=st["auc"], median_add_d=st["median_add_d"], median_kpt_err=st["median_kpt_err"])
+    net.train(was)
     return res
 
 
@@ -281,10 +387,7 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     for ``init: pvnet``. The run folder is :func:`run_dir` (out, kind, obj_id)."""
     if kind not in ("pvnet", "innov"):
         raise TrainError(f"unknown model kind {kind!r} (pvnet or innov)")
-    rank, world = _distributed()
-    dev = resolve_device(device or tc.device)
-    if world > 1 and dev.type == "cuda":
-        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    rank, world, dev = _distributed(resolve_device(device or tc.device))
     rdir = run_dir(out, kind, obj_id)
     ckpt_path = rdir / "checkpoint.pt"
     if ckpt_path.exists() and not resume:
@@ -292,24 +395,36 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     torch.manual_seed(tc.seed)
     aug = tc.augment if tc.augment.enable else None
     ds = PoseDataset(data_root, splits=tc.splits, obj_id=obj_id, out_hw=(tc.height, tc.width), augment=aug,
-                     seed=tc.seed, with_vertex=False)
+                     seed=tc.seed, with_vertex=False, zoom=tc.zoom)
     if len(ds) == 0:
         raise TrainError(f"{data_root}: no samples of object {obj_id} in {tc.splits}")
     K = ds.num_keypoints
     net = build_model(kind, K, tc)
     if tc.backbone_weights:
-        if kind == "pvnet":
-            net.encoder.load_torchvision_weights(tc.backbone_weights)
-        else:
-            net.load_torchvision_weights(tc.backbone_weights)
-    net.to(dev)
+        try:
+            wpath = resolve_backbone_weights(tc.backbone_weights)
+            if kind == "pvnet":
+                net.encoder.load_torchvision_weights(wpath)
+            else:
+                net.load_torchvision_weights(wpath)
+        except (OSError, ValueError) as exc:
+            raise TrainError(f"{kind}.backbone_weights: {exc}") from None
+    prec = resolve_precision(tc.precision, dev, "auto" if tc.channels_last is None else tc.channels_last)
+    net = prec.prepare(net.to(dev))
     optimizer = torch.optim.Adam(net.parameters(), lr=tc.lr)
     epoch0, step, batch0 = 0, 0, 0
     meta_base = {"kind": kind, "obj_id": int(obj_id), "num_keypoints": int(K), "train_config": to_dict(tc),
                  "pipeline": pipeline_dict or {}, "data_root": str(data_root)}
     if resume and ckpt_path.exists():
-        obj = load_checkpoint(ckpt_path, kind)
+        try:
+            obj = load_checkpoint(ckpt_path, kind)
+        except TrainError as exc:
+            raise TrainError(f"{exc}; delete it or pass --restart to train from scratch") from None
         m = obj["meta"]
+        diff = config_differences(m.get("train_config") or {}, to_dict(tc))
+        if diff:
+            raise TrainError(f"{ckpt_path}: cannot resume with other settings ({', '.join(diff)}); pass "
+                             f"--restart to train from scratch")
         if int(m["num_keypoints"]) != K or int(m["obj_id"]) != obj_id:
             raise TrainError(f"{ckpt_path}: checkpoint is for object {m['obj_id']} with {m['num_keypoints']} "
                              f"keypoints; the data has object {obj_id} with {K}")
@@ -327,41 +442,50 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
         pobj = load_checkpoint(pvnet_ckpt, "pvnet")
         if int(pobj["meta"]["num_keypoints"]) != K:
             raise TrainError(f"{pvnet_ckpt}: PVNet has {pobj['meta']['num_keypoints']} keypoints, the data {K}")
-        pvnet = model_from_checkpoint(pobj, dev)
+        pvnet = prec.prepare(model_from_checkpoint(pobj, dev))
         for p in pvnet.parameters():
             p.requires_grad_(False)
     model = net
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
-    amp = bool(tc.amp and dev.type == "cuda")
-    scaler = torch.amp.GradScaler("cuda") if amp else None
+    scaler = torch.amp.GradScaler("cuda") if prec.needs_scaler else None
+    if resume and ckpt_path.exists() and scaler is not None and obj.get("scaler"):
+        scaler.load_state_dict(obj["scaler"])
+    log.info("%s object %d: %d samples, precision %s%s on %s", kind, obj_id, len(ds), prec.name,
+             ", channels_last" if prec.channels_last else "", dev)
     if rank == 0:
         rdir.mkdir(parents=True, exist_ok=True)
         (rdir / "config.yaml").write_text(yaml.safe_dump({"kind": kind, "obj_id": obj_id, "train": to_dict(tc),
-                                                          "data": str(data_root)}, sort_keys=True))
+                                                          "data": str(data_root),
+                                                          "data_digest": data_digest(data_root)}, sort_keys=True))
     metrics = open(rdir / "metrics.jsonl", "a") if rank == 0 else None
     gen = torch.Generator().manual_seed(tc.seed + 1000 * step)
     t_start = time.perf_counter()
+    val_s = 0.0                        # time spent validating, left out of the training time
     first_loss = last_loss = None
     stopped = False
     total_steps = tc.max_steps or None
+    loader = _Loader(ds, tc.num_workers, pin=dev.type == "cuda")
+    if dev.type == "cuda":
+        torch.backends.cudnn.benchmark = True      # fixed input sizes: let cuDNN pick its fastest kernels
     bar = tqdm(total=total_steps, initial=step, unit="step", desc=f"{kind} obj {obj_id}",
                disable=not progress or rank != 0)
     try:
         for epoch in range(epoch0, tc.epochs):
-            lr = learning_rate(tc, epoch)
-            for g in optimizer.param_groups:
-                g["lr"] = lr
             ds.set_epoch(epoch)
             batches = _epoch_batches(len(ds), tc.batch_size, tc.seed, epoch, rank, world)
+            spe = max(len(batches), 1) * (tc.T if kind == "innov" and tc.backprop == "each" else 1)
             start_b = batch0 if epoch == epoch0 else 0
             model.train()
             run_loss, run_n = 0.0, 0
-            for bi, samples in enumerate(_Loader(ds, batches[start_b:], tc.num_workers), start=start_b):
+            for bi, samples in enumerate(loader.epoch(epoch, batches[start_b:]), start=start_b):
                 b = _stack(samples, dev)
+                lr = learning_rate(tc, epoch, step, spe)
+                for g in optimizer.param_groups:
+                    g["lr"] = lr
                 if kind == "pvnet":
-                    with torch.autocast(device_type=dev.type, dtype=torch.float16, enabled=amp):
-                        out_ = model(b["img"])
+                    with prec.autocast():
+                        out_ = model(prec.input(b["img"]))
                     loss, parts = pvnet_loss({k: v.float() for k, v in out_.items()}, b["mask"], b["vertex"])
                     optimizer.zero_grad(set_to_none=True)
                     backward_step(loss, optimizer, scaler)
@@ -370,10 +494,10 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                 else:
                     with torch.no_grad():
                         if tc.init == "pvnet":
-                            X0, _ = pvnet_initial_state(pvnet, b["img"], b["mask"])
+                            X0, _ = pvnet_initial_state(pvnet, b["img"], b["mask"], prec)
                         else:
                             X0 = gt_noise_state(b["mask"], b["kpts_2d"], tc.noise, gen)
-                    recs, n_steps = innov_step(model, optimizer, b["img"], X0, b["vertex"], b["mask"], tc, scaler, amp)
+                    recs, n_steps = innov_step(model, optimizer, b["img"], X0, b["vertex"], b["mask"], tc, scaler, prec)
                     rec = {k: float(np.mean([r[k] for r in recs])) for k in recs[0]}
                     rec["loss_per_update"] = [r["loss"] for r in recs]
                 step += n_steps
@@ -384,31 +508,50 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                 run_n += 1
                 if metrics is not None and (step - n_steps) // tc.log_every != step // tc.log_every:
                     metrics.write(json.dumps({"epoch": epoch, "step": step, "lr": lr, **rec,
-                                              "time_s": round(time.perf_counter() - t_start, 2)}) + "\n")
+                                              "time_s": round(time.perf_counter() - t_start, 2),
+                                              "train_s": round(time.perf_counter() - t_start - val_s, 2)}) + "\n")
                     metrics.flush()
-                if total_steps and step >= total_steps:
+                last = bool(total_steps and step >= total_steps)
+                if tc.val_every_steps and (last or (step - n_steps) // tc.val_every_steps != step // tc.val_every_steps):
+                    if metrics is not None:        # rank 0, on the unwrapped model; the others wait
+                        t_val = time.perf_counter()
+                        train_s = t_val - t_start - val_s
+                        v = validate(kind, model, pvnet, data_root, obj_id, tc, dev, prec)
+                        val_s += time.perf_counter() - t_val
+                        metrics.write(json.dumps({"epoch": epoch, "step": step, "lr": lr, "val": v,
+                                                  "train_s": round(train_s, 2)}) + "\n")
+                        metrics.flush()
+                    _barrier(world)
+                if last:
                     stopped = True
                     if rank == 0:
                         save_checkpoint(ckpt_path, model, optimizer, {**meta_base, "epoch": epoch, "step": step,
-                                                                      "batch_in_epoch": bi + 1})
+                                                                      "batch_in_epoch": bi + 1}, scaler)
                     break
             if stopped:
                 break
+            validating = bool(tc.val_every and (epoch + 1) % tc.val_every == 0)
             if metrics is not None:
                 rec = {"epoch": epoch, "step": step, "lr": lr, "epoch_loss": run_loss / max(run_n, 1)}
-                if tc.val_every and (epoch + 1) % tc.val_every == 0:
-                    rec["val"] = validate(kind, model, pvnet, data_root, obj_id, tc, dev)
+                if validating:             # rank 0, on the unwrapped model; the others wait at the barrier
+                    t_val = time.perf_counter()
+                    rec["val"] = validate(kind, model, pvnet, data_root, obj_id, tc, dev, prec)
+                    val_s += time.perf_counter() - t_val
                 metrics.write(json.dumps(rec) + "\n")
                 metrics.flush()
+            if validating:
+                _barrier(world)
             if rank == 0:
                 save_checkpoint(ckpt_path, model, optimizer, {**meta_base, "epoch": epoch + 1, "step": step,
-                                                              "batch_in_epoch": 0})
+                                                              "batch_in_epoch": 0}, scaler)
     finally:
         bar.close()
         if metrics is not None:
             metrics.close()
-    secs = time.perf_counter() - t_start
-    summary = {"kind": kind, "obj_id": obj_id, "steps": step, "seconds": round(secs, 1), "device": str(dev),
+    secs = time.perf_counter() - t_start - val_s
+    _barrier(world)                    # every rank has finished and rank 0 has saved
+    summary = {"kind": kind, "obj_id": obj_id, "rank": rank, "steps": step, "seconds": round(secs, 1), "device": str(dev),
+               "precision": prec.name, "validation_seconds": round(val_s, 1),
                "first_loss": first_loss, "last_loss": last_loss, "checkpoint": str(ckpt_path), "samples": len(ds)}
     log.info("%s object %d: %d steps in %.1f s on %s, loss %.4g -> %.4g", kind, obj_id, step, secs, dev,
              first_loss or float("nan"), last_loss or float("nan"))

@@ -1,7 +1,12 @@
-# The CPU accuracy check of bench/accuracy.py: PVNet against PVNet + Innovation CNN on the `test` split, at a
-# size that trains in about 25 minutes on 2 cores. Easier than the demo so that PVNet learns something in that
-# budget: objects nearer the camera, an elevation band, milder augmentation, one object trained (the other two
-# are in every test image as occluders and in the fused training images). Paths are relative to this file.
+# The CPU accuracy check of bench/accuracy.py: PVNet against PVNet + Innovation CNN on the occluded `test`
+# split, sized for this 2-core CPU (about 80 minutes of training). One object trained (the other two are in every
+# test image as occluders and in the fused training images); objects nearer the camera than LINEMOD, an
+# elevation band, milder augmentation. The levers (see README, "Accuracy on a CPU"): bf16 autocast and
+# channels_last (auto on a CPU with AMX / AVX-512 BF16), 12,000 training images of the object instead of
+# 1,600, a cosine schedule that reaches its floor at max_steps, and the zoomed second pass: 70% of the
+# training samples are crops around the object's box, and at test time PVNet runs again on such a crop
+# around its own first-pass mask. Settings are chosen on `val`; `test` is only reported. Paths are relative
+# to this file.
 seed: 1
 output: ../out/accuracy
 camera:
@@ -20,34 +25,45 @@ poses:
   distance_mm: [300.0, 420.0]
   min_visible_fraction: 0.9
 backgrounds: {source: procedural}
-train_render: {count: 800}
-train_fuse: {count: 800}
+train_render: {count: 6000}
+train_fuse: {count: 6000}
+val: {count: 200}
 test: {count: 300}
 generate: {workers: 2, scene_size: 200, shard_size: 50}
 pvnet:
-  epochs: 100
-  max_steps: 5000
+  max_steps: 9000
   batch_size: 16
   lr: 0.001
-  height: 72
-  width: 96
+  lr_schedule: cosine
+  lr_min: 0.00001
+  warmup_steps: 200
+  height: 96
+  width: 128
   net_width: 0.5
   val_every: 0
+  val_every_steps: 1500
+  val_images: 100
   num_workers: 0
   objects: [1]
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
+  zoom: {prob: 0.7, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
 innov:
-  epochs: 100
-  max_steps: 1000
+  max_steps: 1200
   batch_size: 16
   lr: 0.001
-  height: 72
-  width: 96
+  lr_schedule: cosine
+  lr_min: 0.00001
+  warmup_steps: 100
+  height: 96
+  width: 128
   net_width: 0.5
   val_every: 0
+  val_every_steps: 300
+  val_images: 64
   num_workers: 0
   objects: [1]
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
+  zoom: {prob: 1.0, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
   T: 2
   alpha: 0.6
   gamma: 10.0

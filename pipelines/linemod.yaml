@@ -45,9 +45,58 @@ backgrounds:
   source: ../data/backgrounds/SUN397
 train_render: {count: 10000}
 train_fuse: {count: 10000}
+val: {count: 500}
 test: {count: 1000}
 generate:
   workers: 8
   backend: loky
   scene_size: 1000
   shard_size: 250
+# Training at the paper's size on a GPU (bf16 autocast where the GPU has it, fp16 with a grad scaler otherwise;
+# channels_last). PVNet follows clean-pvnet (Adam 1e-3 halved every 20 epochs, batch 32, 240 epochs), the
+# Innovation CNN the paper (x0.85 every 10 epochs to 1e-5, batch 64, 50 epochs, T = 2, alpha 0.6, gamma 10).
+# ImageNet weights: `imagenet` takes torchvision's resnet18-f37072fd.pth from torch's hub cache (downloaded
+# there where the machine has the network); or give the file's path.
+pvnet:
+  epochs: 240
+  batch_size: 32
+  lr: 0.001
+  lr_schedule: halve
+  lr_step: 20
+  height: 120
+  width: 160
+  net_width: 1.0
+  num_workers: 8
+  precision: auto
+  backbone_weights: imagenet
+  val_every: 10
+  val_images: 200
+  zoom: {prob: 0.5, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
+innov:
+  epochs: 50
+  batch_size: 64
+  lr: 0.001
+  lr_schedule: paper
+  lr_gamma: 0.85
+  lr_step: 10
+  lr_min: 0.00001
+  height: 120
+  width: 160
+  net_width: 1.0
+  num_workers: 8
+  precision: auto
+  backbone_weights: imagenet
+  val_every: 5
+  val_images: 200
+  zoom: {prob: 1.0, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
+  T: 2
+  alpha: 0.6
+  gamma: 10.0
+evaluate:
+  alpha: 0.01
+  t_max: 120
+  tol: 0.001
+  record_every: 5
+  overlays: 8
+  batch_size: 32
+  precision: auto

@@ -18,7 +18,7 @@ def tiny_data(tmp_path_factory):
 
 
 def _cfg(**kw):
-    base = dict(epochs=100, batch_size=8, lr=3e-3, height=64, width=80, splits=["train_render"], num_workers=0,
+    base = dict(epochs=100, batch_size=8, lr=3e-3, lr_min=3e-3, height=64, width=80, splits=["train_render"], num_workers=0,
                 val_every=0, net_width=0.25)
     base.update(kw)
     c = PVNetTrainConfig(**base)
@@ -27,13 +27,47 @@ def _cfg(**kw):
 
 
 def test_learning_rate_schedules():
-    c = PVNetTrainConfig()
+    c = InnovTrainConfig()                                          # the paper: x0.85 every 10 epochs
+    assert (c.lr_schedule, c.batch_size, c.epochs) == ("paper", 64, 50)
     assert learning_rate(c, 0) == pytest.approx(1e-3)
     assert learning_rate(c, 10) == pytest.approx(0.85e-3)
     assert learning_rate(c, 25) == pytest.approx(1e-3 * 0.85 ** 2)
     assert learning_rate(c, 10_000) == pytest.approx(1e-5)          # the floor
-    h = dataclasses.replace(c, lr_schedule="halve")
+    h = PVNetTrainConfig()                                          # clean-pvnet: halved every 20 epochs
+    assert (h.lr_schedule, h.batch_size, h.epochs) == ("halve", 32, 240)
     assert learning_rate(h, 19) == pytest.approx(1e-3) and learning_rate(h, 20) == pytest.approx(5e-4)
+    assert learning_rate(h, 100) == pytest.approx(1e-3 * 0.5 ** 5)
+    assert learning_rate(h, 239) == pytest.approx(1e-5)           # 0.5 ** 11 is below the floor
+
+
+@pytest.mark.parametrize("sched", ["paper", "step", "halve", "cosine"])
+def test_schedule_reaches_its_floor_at_max_steps(sched):
+    c = dataclasses.replace(PVNetTrainConfig(), lr_schedule=sched, max_steps=1000, lr=1e-3, lr_min=1e-5)
+    lrs = [learning_rate(c, 0, s) for s in range(1000)]
+    assert lrs[0] == pytest.approx(1e-3)
+    assert lrs[-1] == pytest.approx(1e-5)                          # the floor at the last step
+    assert all(a >= b - 1e-15 for a, b in zip(lrs, lrs[1:]))       # never rises
+    assert lrs[500] > 1e-5 * 1.01                                   # and not at the floor half-way
+    w = dataclasses.replace(c, warmup_steps=100)
+    assert learning_rate(w, 0, 0) == pytest.approx(1e-4)            # warm-up from lr / 10
+    assert learning_rate(w, 0, 50) == pytest.approx(0.55 * learning_rate(c, 0, 50))
+
+
+def test_applied_learning_rate_follows_the_schedule(tiny_data, tmp_path, monkeypatch):
+    """The optimiser's learning rate at every step is the schedule's (not only computed: applied)."""
+    seen = []
+    orig = torch.optim.Adam.step
+
+    def spy(self, *a, **k):
+        seen.append(self.param_groups[0]["lr"])
+        return orig(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", spy)
+    c = _cfg(max_steps=16, lr_schedule="cosine", lr=1e-3, lr_min=1e-5, warmup_steps=4)
+    train("pvnet", tiny_data, tmp_path, 1, c, progress=False)
+    assert len(seen) == 16
+    assert seen == pytest.approx([learning_rate(c, 0, s) for s in range(16)], rel=1e-12)
+    assert seen[-1] == pytest.approx(1e-5)
 
 
 def test_tiny_pvnet_loss_halves(tiny_data, tmp_path):
@@ -125,3 +159,44 @@ def test_ddp_with_torchrun_splits_the_data(tiny_data, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     ck = load_checkpoint(tmp_path / "runs" / "pvnet" / "obj_000001" / "checkpoint.pt", "pvnet")
     assert ck["meta"]["epoch"] == 2 and ck["meta"]["step"] == 2 * (64 // 2 // 8)
+
+
+def test_persistent_workers_give_the_in_process_batches(tiny_data, tmp_path):
+    """DataLoader workers that live across epochs draw each epoch's augmentation ((epoch, index) keys), so two
+    workers train the very weights that loading in this process does, past an epoch boundary."""
+    c0 = _cfg(max_steps=10, num_workers=0)
+    c0.augment = dataclasses.replace(c0.augment, enable=True)
+    c2 = dataclasses.replace(c0, num_workers=2)
+    train("pvnet", tiny_data, tmp_path / "w0", 1, c0, progress=False)          # 8 batches an epoch: 2 epochs
+    train("pvnet", tiny_data, tmp_path / "w2", 1, c2, progress=False)
+    wa = load_checkpoint(tmp_path / "w0" / "pvnet" / "obj_000001" / "checkpoint.pt")["model"]
+    wb = load_checkpoint(tmp_path / "w2" / "pvnet" / "obj_000001" / "checkpoint.pt")["model"]
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+
+
+def test_validation_reads_val_and_writes_its_record(tmp_path):
+    """val_every_steps validates on the `val` split (never `test`) through the evaluation's path and writes
+    loss, mask IoU, field cosine, ADD(-S), AUC and the training time without validation."""
+    import json
+
+    root = tmp_path / "d"
+    write_tiny_bop(root, n_images=16, split="train_render", seed=3)
+    write_tiny_bop(root, n_images=3, split="val", seed=8)
+    c = _cfg(max_steps=4, val_every_steps=2, val_images=3, batch_size=4)
+    train("pvnet", root, tmp_path / "r", 1, c, progress=False)
+    recs = [json.loads(x) for x in (tmp_path / "r" / "pvnet" / "obj_000001" / "metrics.jsonl").read_text().splitlines()]
+    vals = [r for r in recs if r.get("val")]
+    assert [r["step"] for r in vals] == [2, 4]
+    for r in vals:
+        v = r["val"]
+        assert v["images"] == 3 and 0 <= v["mask_iou"] <= 1 and -1 <= v["field_cos"] <= 1
+        assert 0 <= v["add_s"] <= 100 and 0 <= v["auc"] <= 1 and r["train_s"] > 0
+    assert all("lr" in r for r in recs)
+    # no val split: validation is skipped, never done on test
+    root2 = tmp_path / "d2"
+    write_tiny_bop(root2, n_images=16, split="train_render", seed=3)
+    write_tiny_bop(root2, n_images=3, split="test", seed=8)
+    train("pvnet", root2, tmp_path / "r2", 1, c, progress=False)
+    recs2 = [json.loads(x) for x in (tmp_path / "r2" / "pvnet" / "obj_000001" / "metrics.jsonl").read_text().splitlines()]
+    assert not any(r.get("val") for r in recs2)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import os
+from pathlib import Path
 from collections.abc import Mapping
 
 import torch
@@ -274,3 +275,35 @@ def load_torchvision_weights(model: ResNet18, path: str | os.PathLike, conv1: st
     # Anything still missing is fc.* (kept) or conv1 (mode 'random') or num_batches_tracked (kept).
     logger.info("loaded ResNet-18 weights from %s (%d tensors; kept as they were: %s)", path, len(src),
                 sorted(result.missing_keys) or "none")
+
+
+IMAGENET_RESNET18_URL = "https://download.pytorch.org/models/resnet18-f37072fd.pth"   # torchvision's IMAGENET1K_V1
+
+
+class WeightsUnavailable(ValueError):
+    """``backbone_weights: imagenet`` where the file is neither cached nor downloadable; one line."""
+
+
+def resolve_backbone_weights(spec: str, download=None) -> str:
+    """The state-dict file that ``backbone_weights`` names: a path as it is, or for ``imagenet`` torchvision's
+    ImageNet ResNet-18 file (``resnet18-f37072fd.pth``) from torch's hub cache (``$TORCH_HOME/hub/checkpoints``,
+    where torchvision keeps it), downloaded there first where the machine has the network. ``download``
+    (tests) replaces ``torch.hub.download_url_to_file``. Raises :class:`WeightsUnavailable` saying how to pass
+    a file instead."""
+    if spec != "imagenet":
+        return spec
+    import torch.hub
+    cache = Path(torch.hub.get_dir()) / "checkpoints"
+    path = cache / IMAGENET_RESNET18_URL.rsplit("/", 1)[1]
+    if path.is_file():
+        return str(path)
+    download = download or torch.hub.download_url_to_file
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        download(IMAGENET_RESNET18_URL, str(path), hash_prefix="f37072fd", progress=False)
+    except Exception as exc:  # no network, a proxy, a bad hash: all mean the same to the user
+        Path(str(path) + ".partial").unlink(missing_ok=True)
+        raise WeightsUnavailable(
+            f"backbone_weights: imagenet: {path.name} is not in {cache} and cannot be downloaded "
+            f"({type(exc).__name__}); copy torchvision's file there or set backbone_weights to its path") from None
+    return str(path)
