@@ -16,7 +16,8 @@ def _expected() -> tuple:
     from .data import DatasetError
     from .evaluate import EvaluationError
     from .train import TrainError
-    errs = [TrainError, DatasetError, EvaluationError]
+    from .bop_results import BopResultsError
+    errs = [TrainError, DatasetError, EvaluationError, BopResultsError]
     try:
         from .metrics import UnitsError
         errs.append(UnitsError)
@@ -36,8 +37,11 @@ def _load(args):
 def cmd_train(args) -> int:
     from .pipeline import runs_root, train_stage
     cfg = _load(args)
+    if args.restart and args.resume:
+        from .train import TrainError
+        raise TrainError("--restart and --resume exclude each other")
     summary = train_stage(cfg, args.model, Path(cfg.output), runs_root(cfg, args.out), resume=args.resume,
-                          device=args.device, where=args.pipeline, progress=not args.quiet)
+                          device=args.device, where=args.pipeline, progress=not args.quiet, restart=args.restart)
     print(json.dumps({str(k): v for k, v in summary.items()}))
     return 0
 
@@ -48,8 +52,8 @@ def cmd_evaluate(args) -> int:
     runs = runs_root(cfg, args.runs)
     rep = evaluate_stage(cfg, Path(cfg.output), runs, report_dir=args.out, pvnet=args.pvnet, innov=args.innov,
                          device=args.device, where=args.pipeline, with_innov=not args.no_innov,
-                         progress=not args.quiet)
-    print(json.dumps({"report": rep["report"], "objects": [
+                         progress=not args.quiet, bop_results=args.bop_results, bop_dataset=args.bop_dataset)
+    print(json.dumps({"report": rep["report"], "bop_results": rep.get("bop_results"), "objects": [
         {k: s[k] for k in ("obj_id", "pvnet", "innov", "improvement") if k in s} for s in rep["summaries"]]}))
     return 0
 
@@ -59,6 +63,56 @@ def cmd_run(args) -> int:
     cfg = _load(args)
     res = run_pipeline(cfg, args.pipeline, device=args.device, progress=not args.quiet)
     print(json.dumps({"report": res["report"], "timings": res["timings"]}))
+    return 0
+
+
+def cmd_predict(args) -> int:
+    import cv2
+
+    from .evaluate import EvaluationError
+    from .bop_results import write_bop19_csv
+    from .config import load_sections
+    from .pipeline import object_ids, runs_root
+    from .predict import IMAGE_SUFFIXES, Predictor, draw_prediction, parse_K
+    cfg = _load(args)
+    _, _, ev = load_sections(cfg, args.pipeline)
+    try:
+        K = parse_K(args.K)
+    except ValueError as exc:
+        raise EvaluationError(str(exc)) from None
+    images = []
+    for item in args.images:
+        p = Path(item)
+        if p.is_dir():
+            images += sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+        elif p.is_file():
+            images.append(p)
+        else:
+            raise EvaluationError(f"{p}: no such image or folder")
+    if not images:
+        raise EvaluationError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {' '.join(args.images)}")
+    ids = object_ids(cfg, args.objects or ev.objects)
+    pred = Predictor(cfg.output, runs_root(cfg, args.runs), ids, ev, refine=not args.no_refine, device=args.device)
+    out = Path(args.out)
+    (out / "overlays").mkdir(parents=True, exist_ok=True)
+    rows = []
+    with open(out / "predictions.jsonl", "w") as fh:
+        for im_id, path in enumerate(images):
+            image, est = pred.predict_file(path, K)
+            seconds = sum(e["seconds"] for e in est)
+            for e in est:
+                rec = {"image": str(path), "im_id": im_id, "obj_id": e["obj_id"],
+                       "R": None if e["R"] is None else e["R"].tolist(),
+                       "t": None if e["t"] is None else e["t"].tolist(), "score": e["score"],
+                       "inliers": e["inliers"], "seconds": round(e["seconds"], 4), "refined": e["refined"],
+                       "reason": e["reason"]}
+                fh.write(json.dumps(rec) + "\n")
+                rows.append({"scene_id": 0, "im_id": im_id, "obj_id": e["obj_id"], "score": e["score"],
+                             "R": e["R"], "t": e["t"], "time": seconds})
+            cv2.imwrite(str(out / "overlays" / f"{im_id:06d}_{path.stem}.png"),
+                        draw_prediction(image, K, est, pred.objects))
+    write_bop19_csv(out / "predictions_bop19.csv", rows)
+    print(json.dumps({"images": len(images), "objects": ids, "out": str(out)}))
     return 0
 
 
@@ -84,6 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", default=None, help="runs folder (default: <output>_runs)")
     t.add_argument("--device", choices=["cpu", "cuda"], default=None)
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its checkpoint")
+    t.add_argument("--restart", action="store_true",
+                   help="delete the object's run (checkpoint, metrics, done marker) and train from scratch")
     t.set_defaults(fn=cmd_train)
 
     e = sub.add_parser("evaluate", help="evaluate on the test split and write the report")
@@ -95,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--no-innov", action="store_true", help="evaluate PVNet alone")
     e.add_argument("--out", default=None, help="report folder (default: RUNS/report)")
     e.add_argument("--device", choices=["cpu", "cuda"], default=None)
+    e.add_argument("--bop-results", default=None, metavar="DIR",
+                   help="also write BOP19 CSVs (METHOD_DATASET-SPLIT.csv) for PVNet and PVNet + Innovation")
+    e.add_argument("--bop-dataset", default=None, help="DATASET in the CSV names (default: the data folder's name)")
     e.set_defaults(fn=cmd_evaluate)
 
     a = sub.add_parser("ablate", help="train and score the Innovation CNN variants of the 'ablation' section")
@@ -103,6 +162,18 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--runs", default=None)
     a.add_argument("--device", choices=["cpu", "cuda"], default=None)
     a.set_defaults(fn=cmd_ablate)
+
+    pr = sub.add_parser("predict", help="estimate poses on new images with the trained models")
+    pr.add_argument("pipeline")
+    pr.add_argument("images", nargs="+", metavar="IMAGE_OR_DIR")
+    pr.add_argument("--K", required=True, help="fx,fy,cx,cy or a JSON file (3x3, BOP camera.json or cam_K)")
+    pr.add_argument("--objects", type=int, nargs="+", default=None)
+    pr.add_argument("--no-refine", action="store_true", help="PVNet's pose only (no Innovation CNN)")
+    pr.add_argument("--out", required=True, help="folder for predictions.jsonl, predictions_bop19.csv, overlays/")
+    pr.add_argument("--data", default=None, help="the dataset the models were trained on (default: output)")
+    pr.add_argument("--runs", default=None)
+    pr.add_argument("--device", choices=["cpu", "cuda"], default=None)
+    pr.set_defaults(fn=cmd_predict)
 
     r = sub.add_parser("run", help="generate, train both models, evaluate; every stage resumes")
     r.add_argument("pipeline")

@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 from pathlib import Path
+
+import yaml
 
 from datagen.config import PipelineConfig, resolve_path, to_dict
 
@@ -39,9 +42,11 @@ def object_ids(cfg: PipelineConfig, chosen: list | None) -> list[int]:
 
 def train_stage(cfg: PipelineConfig, kind: str, data: Path, runs: Path, resume: bool = True,
                 device: str | None = None, where: str = "<pipeline>", progress: bool = True, tc=None,
-                pvnet_runs: Path | None = None) -> dict:
-    """Train ``kind`` for every configured object; finished runs (done.json) are skipped. ``tc`` overrides
-    the section's settings; ``pvnet_runs`` is where the frozen PVNets are (default ``runs``)."""
+                pvnet_runs: Path | None = None, restart: bool = False) -> dict:
+    """Train ``kind`` for every configured object; finished runs (done.json) trained with the same settings
+    and data are skipped, others are refused (:func:`check_run_matches`) unless ``restart`` clears them
+    first. ``tc`` overrides the section's settings; ``pvnet_runs`` is where the frozen PVNets are (default
+    ``runs``)."""
     pv, inn, _ = load_sections(cfg, where)
     tc = tc or (pv if kind == "pvnet" else inn)
     pvnet_runs = pvnet_runs or runs
@@ -49,8 +54,11 @@ def train_stage(cfg: PipelineConfig, kind: str, data: Path, runs: Path, resume: 
     for oid in object_ids(cfg, tc.objects):
         rdir = run_dir(runs, kind, oid)
         done = rdir / "done.json"
+        if restart:
+            clear_run(rdir)
         if done.is_file():
-            log.info("%s object %d: already trained (%s)", kind, oid, done)
+            check_run_matches(rdir, tc, data)
+            log.info("%s object %d: already trained with these settings (%s)", kind, oid, done)
             out[oid] = json.loads(done.read_text())
             continue
         pvnet_ckpt = run_dir(pvnet_runs, "pvnet", oid) / "checkpoint.pt" if kind == "innov" else None
@@ -60,17 +68,46 @@ def train_stage(cfg: PipelineConfig, kind: str, data: Path, runs: Path, resume: 
         summary = train(kind, data, runs, oid, tc, pipeline_dict=to_dict(cfg),
                         resume=resume and (rdir / "checkpoint.pt").exists(), device=device,
                         pvnet_ckpt=pvnet_ckpt, progress=progress)
-        done.write_text(json.dumps(summary, indent=1))
+        if summary.get("rank", 0) == 0:   # after train()'s closing barrier: no rank can still fail
+            done.write_text(json.dumps(summary, indent=1))
         out[oid] = summary
     return out
+
+
+RUN_FILES = ("checkpoint.pt", "checkpoint.pt.tmp", "metrics.jsonl", "config.yaml", "done.json")
+
+
+def clear_run(rdir: Path) -> None:
+    """Delete what a training run wrote in ``rdir`` (and nothing else)."""
+    for name in RUN_FILES:
+        (rdir / name).unlink(missing_ok=True)
+
+
+def check_run_matches(rdir: Path, tc, data: Path) -> None:
+    """Refuse a finished run whose settings or data differ from ``tc`` and ``data`` (the keys that change the
+    model: everything but :data:`innovcnn.train.RUN_NEUTRAL_KEYS`), naming the keys and the way out."""
+    from .train import config_differences, data_digest
+    try:
+        rec = yaml.safe_load((rdir / "config.yaml").read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        rec = {}
+    diff = config_differences(rec.get("train") or {}, to_dict(tc))
+    if rec.get("data_digest") not in (None, data_digest(data)):
+        diff.append("the data (dataset.yaml changed)")
+    if diff:
+        raise TrainError(f"{rdir}: trained with other settings ({', '.join(diff)}); pass --restart to train "
+                         f"again, or --out for another runs folder")
 
 
 def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path | None = None,
                    pvnet: str | None = None, innov: str | None = None, device: str | None = None,
                    where: str = "<pipeline>", with_innov: bool = True, progress: bool = True,
-                   extra_settings: dict | None = None) -> dict:
+                   extra_settings: dict | None = None, bop_results: str | Path | None = None,
+                   bop_dataset: str | None = None) -> dict:
     """Evaluate every configured object and write the report. ``pvnet``/``innov`` override the checkpoint
-    (a file, for one object, or a runs folder)."""
+    (a file, for one object, or a runs folder). ``bop_results``: a folder for the BOP19 CSVs of PVNet
+    (``pvnet_DATASET-SPLIT.csv``) and PVNet + Innovation (``pvnet-innov_...``); DATASET defaults to the
+    data folder's name."""
     from .evaluate import evaluate_object
     from .report import write_report
     pv, inn, ev = load_sections(cfg, where)
@@ -106,7 +143,16 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
     names = {o.id: o.name or str(o.id) for o in cfg.objects}
     settings = {"evaluate": to_dict(ev), "pvnet_train": to_dict(pv), "innov_train": to_dict(inn),
                 "data": str(data), "seconds": round(time.perf_counter() - t0, 1), **(extra_settings or {})}
-    return write_report(results, report_dir, settings, names)
+    rep = write_report(results, report_dir, settings, names)
+    if bop_results is not None:
+        from .bop_results import result_name, rows_from_evaluation, write_bop19_csv
+        files = []
+        for model, method in (("pvnet", "pvnet"), ("innov", "pvnet-innov")):
+            if any(r.get(model) for r in results):
+                files.append(str(write_bop19_csv(Path(bop_results) / result_name(
+                    method, bop_dataset or Path(data).name, ev.split), rows_from_evaluation(results, model))))
+        rep["bop_results"] = files
+    return rep
 
 
 def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<pipeline>",
@@ -124,9 +170,13 @@ def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<p
     _, inn, ev = load_sections(cfg, where)
     variants = {"pipeline": {}, **cfg.ablation}
     table = {}
-    for name, over in variants.items():
+    for name, over in variants.items():         # every variant checked before any is trained
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", str(name)) or ".." in str(name):
+            raise ConfigError(f"{where}: 'ablation.{name}': a variant name must be letters, digits, '_', '-' "
+                              f"or '.' (it names a folder under the runs folder)")
         if not isinstance(over, dict):
             raise ConfigError(f"{where}: 'ablation.{name}' must be a mapping of innov keys")
+    for name, over in variants.items():
         tc = from_dict(InnovTrainConfig, {**cfg.innov, **over}, where, prefix=f"ablation.{name}.")
         vruns = runs if name == "pipeline" else runs / "ablation" / name
         train_stage(cfg, "innov", data, vruns, device=device, where=where, progress=progress, tc=tc,

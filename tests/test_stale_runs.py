@@ -1,0 +1,77 @@
+"""A finished or interrupted run is reused only with the settings and data it was trained with; --restart trains
+again; a truncated checkpoint names the file and the way out; ablation variant names cannot leave the runs
+folder."""
+import pytest
+import yaml
+
+from bop_fixture import write_tiny_bop
+from datagen.config import ConfigError, load_pipeline
+from innovcnn.cli import main as innovcnn_main
+from innovcnn.pipeline import ablation_stage
+from innovcnn.train import load_checkpoint
+
+
+@pytest.fixture()
+def setup(tmp_path):
+    data = write_tiny_bop(tmp_path / "data", n_images=8, split="train_render", seed=1)
+    (data / "dataset.yaml").write_text("seed: 1\n")
+
+    def pipeline(**pvnet):
+        p = tmp_path / "p.yaml"
+        p.write_text(yaml.safe_dump({"output": str(data), "objects": [{"id": 1, "mesh": "unused.ply"}],
+                                     "pvnet": {"max_steps": 2, "batch_size": 4, "height": 32, "width": 48,
+                                               "net_width": 0.25, "num_workers": 0, "val_every": 0,
+                                               "splits": ["train_render"], **pvnet}}))
+        return p
+    return data, tmp_path / "runs", pipeline
+
+
+def _train(p, runs, *extra):
+    return innovcnn_main(["-q", "train", str(p), "--model", "pvnet", "--out", str(runs), *extra])
+
+
+def test_changed_settings_are_refused_then_restart_trains(setup, capsys):
+    data, runs, pipeline = setup
+    assert _train(pipeline(), runs) == 0
+    assert _train(pipeline(num_workers=0, log_every=5), runs) == 0        # run-neutral keys: reused
+    assert _train(pipeline(max_steps=3, width=64), runs) != 0
+    err = capsys.readouterr().err
+    assert "max_steps 2 -> 3" in err and "width 48 -> 64" in err and "--restart" in err
+    assert len(err.strip().splitlines()) == 1
+    assert load_checkpoint(runs / "pvnet" / "obj_000001" / "checkpoint.pt")["meta"]["step"] == 2
+    assert _train(pipeline(max_steps=3, width=64), runs, "--restart") == 0
+    assert load_checkpoint(runs / "pvnet" / "obj_000001" / "checkpoint.pt")["meta"]["step"] == 3
+
+
+def test_changed_data_is_refused(setup, capsys):
+    data, runs, pipeline = setup
+    assert _train(pipeline(), runs) == 0
+    (data / "dataset.yaml").write_text("seed: 2\n")
+    assert _train(pipeline(), runs) != 0
+    assert "the data" in capsys.readouterr().err
+
+
+def test_resume_with_other_settings_and_truncated_checkpoint(setup, capsys):
+    data, runs, pipeline = setup
+    assert _train(pipeline(), runs) == 0
+    (runs / "pvnet" / "obj_000001" / "done.json").unlink()             # as if interrupted
+    ck = runs / "pvnet" / "obj_000001" / "checkpoint.pt"
+    assert _train(pipeline(lr=0.01), runs, "--resume") != 0
+    assert "cannot resume with other settings (lr" in capsys.readouterr().err
+    ck.write_bytes(ck.read_bytes()[:100])                                # truncated
+    assert _train(pipeline(), runs, "--resume") != 0
+    err = capsys.readouterr().err
+    assert str(ck) in err and "--restart" in err
+    assert _train(pipeline(), runs, "--restart") == 0
+    assert _train(pipeline(), runs, "--restart", "--resume") != 0
+
+
+@pytest.mark.parametrize("name", ["../x", "/abs", "a/b", ".."])
+def test_ablation_variant_names_stay_inside(setup, tmp_path, name):
+    data, runs, pipeline = setup
+    p = tmp_path / "abl.yaml"
+    p.write_text(yaml.safe_dump({"output": str(data), "objects": [{"id": 1, "mesh": "unused.ply"}],
+                                 "ablation": {name: {"T": 1}}}))
+    with pytest.raises(ConfigError, match="variant name"):
+        ablation_stage(load_pipeline(p), data, runs)
+    assert not (tmp_path / "x").exists()
