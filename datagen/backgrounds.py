@@ -15,6 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .config import DatagenError
+
 __all__ = ["BackgroundError", "IMAGE_EXTENSIONS", "FolderBackgrounds", "ProceduralBackgrounds",
            "background_source", "image_size_from_header"]
 
@@ -23,7 +25,7 @@ logger = logging.getLogger(__name__)
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
 
-class BackgroundError(ValueError):
+class BackgroundError(DatagenError, ValueError):
     """A background source cannot give images (missing or empty folder, every file unreadable)."""
 
 

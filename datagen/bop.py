@@ -21,15 +21,17 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import DatagenError
+
 __all__ = [
     "BopError", "scene_dir", "rgb_path", "depth_path", "mask_path", "mask_visib_path", "dump_json",
     "load_json", "write_json_atomic", "gt_entry", "camera_entry", "load_scene_gt", "load_scene_camera",
     "load_scene_gt_info", "load_scene_kpts", "load_models_info", "load_keypoints", "load_camera",
-    "ImageRecord", "InstanceRecord", "list_scenes", "iter_split", "load_split",
+    "ImageRecord", "InstanceRecord", "list_scenes", "iter_scene", "iter_split", "load_split",
 ]
 
 
-class BopError(ValueError):
+class BopError(DatagenError, ValueError):
     """A BOP folder or file is missing or malformed; the message names it."""
 
 
@@ -259,28 +261,36 @@ def _find_rgb(scene: Path, im_id: int) -> Path:
     return scene / "rgb" / f"{im_id:06d}.jpg"
 
 
+def iter_scene(scene: str | Path, split: str | None = None):
+    """Yield :class:`ImageRecord` for every image of one BOP scene folder, in image-id order (``split``: the
+    records' split name, default the scene folder's parent's name)."""
+    scene = Path(scene)
+    split = scene.parent.name if split is None else split
+    gt = load_scene_gt(scene / "scene_gt.json")
+    cam = load_scene_camera(scene / "scene_camera.json")
+    info = load_scene_gt_info(scene / "scene_gt_info.json") if (scene / "scene_gt_info.json").exists() else {}
+    kp = load_scene_kpts(scene / "scene_kpts.json") if (scene / "scene_kpts.json").exists() else {}
+    for im_id in sorted(gt):
+        if im_id not in cam:
+            raise BopError(f"{scene / 'scene_camera.json'}: no entry for image {im_id}")
+        insts = []
+        for j, g in enumerate(gt[im_id]):
+            k2 = kp.get(im_id, [None] * (j + 1))
+            insts.append(InstanceRecord(
+                inst=j, obj_id=g["obj_id"], R_m2c=g["cam_R_m2c"], t_m2c=g["cam_t_m2c"],
+                mask=mask_path(scene, im_id, j), mask_visib=mask_visib_path(scene, im_id, j),
+                kpts_2d=k2[j]["kpts_2d"] if j < len(k2) and k2[j] is not None else None,
+                info=(info.get(im_id) or [{}] * (j + 1))[j] if j < len(info.get(im_id, [])) else {}))
+        yield ImageRecord(split=split, scene_id=int(scene.name), im_id=im_id,
+                          rgb=_find_rgb(scene, im_id), depth=depth_path(scene, im_id),
+                          K=cam[im_id]["cam_K"], depth_scale=cam[im_id]["depth_scale"], instances=insts)
+
+
 def iter_split(split_dir: str | Path):
     """Yield :class:`ImageRecord` for every image of every scene of a BOP split, in order."""
     split_dir = Path(split_dir)
     for scene in list_scenes(split_dir):
-        gt = load_scene_gt(scene / "scene_gt.json")
-        cam = load_scene_camera(scene / "scene_camera.json")
-        info = load_scene_gt_info(scene / "scene_gt_info.json") if (scene / "scene_gt_info.json").exists() else {}
-        kp = load_scene_kpts(scene / "scene_kpts.json") if (scene / "scene_kpts.json").exists() else {}
-        for im_id in sorted(gt):
-            if im_id not in cam:
-                raise BopError(f"{scene / 'scene_camera.json'}: no entry for image {im_id}")
-            insts = []
-            for j, g in enumerate(gt[im_id]):
-                k2 = kp.get(im_id, [None] * (j + 1))
-                insts.append(InstanceRecord(
-                    inst=j, obj_id=g["obj_id"], R_m2c=g["cam_R_m2c"], t_m2c=g["cam_t_m2c"],
-                    mask=mask_path(scene, im_id, j), mask_visib=mask_visib_path(scene, im_id, j),
-                    kpts_2d=k2[j]["kpts_2d"] if j < len(k2) and k2[j] is not None else None,
-                    info=(info.get(im_id) or [{}] * (j + 1))[j] if j < len(info.get(im_id, [])) else {}))
-            yield ImageRecord(split=split_dir.name, scene_id=int(scene.name), im_id=im_id,
-                              rgb=_find_rgb(scene, im_id), depth=depth_path(scene, im_id),
-                              K=cam[im_id]["cam_K"], depth_scale=cam[im_id]["depth_scale"], instances=insts)
+        yield from iter_scene(scene, split_dir.name)
 
 
 def load_split(split_dir: str | Path) -> list[ImageRecord]:

@@ -25,31 +25,27 @@ def setup_logging(verbose: int = 0) -> None:
 
 
 def _expected_errors() -> tuple:
-    from .bop import BopError
-    from .config import ConfigError
-    from .generate import GenerationError
-    errs = [ConfigError, BopError, GenerationError, FileNotFoundError]
-    for mod, name in (("mesh", "MeshError"), ("backgrounds", "BackgroundError"), ("render", "RendererError"),
-                      ("cluster", "ClusterError"), ("poses", "PoseError"), ("compose", "ComposeError"),
-                      ("export", "ExportError"), ("inspection", "InspectError")):
-        try:
-            m = __import__(f"datagen.{mod}", fromlist=[name])
-            if hasattr(m, name):
-                errs.append(getattr(m, name))
-        except ImportError:
-            pass
-    return tuple(errs)
+    """datagen's error base class (every module's errors derive from it) and the operating system's."""
+    from .config import DatagenError
+    return (DatagenError, OSError)
+
+
+def _message(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        where = f"{exc.filename}: " if exc.filename else ""
+        return f"{where}{exc.strerror}"
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def run_cli(prog: str, fn, args, extra_errors: tuple = ()) -> int:
-    """Run ``fn(args)``; expected errors (datagen's and ``extra_errors``) become one line on stderr and
-    exit code 2."""
+    """Run ``fn(args)``; expected errors (datagen's, the operating system's and ``extra_errors``) become one
+    line on stderr and exit code 2."""
     try:
         rc = fn(args)
         return int(rc or 0)
     except _expected_errors() + tuple(extra_errors) as exc:
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        print(f"{prog}: error: {msg}", file=sys.stderr)
+        print(f"{prog}: error: {_message(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
@@ -104,9 +100,15 @@ def cmd_generate(args) -> int:
 
 
 def cmd_inspect(args) -> int:
-    from .inspection import inspect_dataset
-    report = inspect_dataset(args.dir, sheet=args.sheet, samples=args.samples)
+    from .inspection import SHEET_NAME, inspect_dataset
+    sheet = args.sheet or (Path(args.out) / SHEET_NAME if args.out else None)
+    report = inspect_dataset(args.dir, sheet=sheet, samples=args.samples, verify=args.verify)
     print(json.dumps(report, indent=1))
+    problems = report["problems"]
+    if problems:
+        more = f" (and {len(problems) - 1} more, listed in the report)" if len(problems) > 1 else ""
+        print(f"datagen: {args.dir}: {len(problems)} problem(s): {problems[0]}{more}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -158,14 +160,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to wait for the dask scheduler (default 20, or env DATAGEN_DASK_TIMEOUT_S)")
     g.add_argument("--platform", choices=["egl", "osmesa"], default=None, help="OpenGL platform")
     g.add_argument("--seed", type=int, default=None)
-    g.add_argument("--resume", action="store_true", help="continue an interrupted run")
-    g.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    g.add_argument("--resume", action="store_true", help="continue an interrupted run (inputs must be unchanged)")
+    g.add_argument("--overwrite", action="store_true",
+                   help="replace the dataset in the output folder (only a folder datagen wrote)")
     g.set_defaults(fn=cmd_generate)
 
-    i = sub.add_parser("inspect", help="dataset summary and a contact sheet PNG")
+    i = sub.add_parser("inspect", help="dataset summary, completeness and damage checks, a contact sheet PNG",
+                       description="Counts, pose coverage and a contact sheet; the images, objects and splits "
+                       "that dataset.yaml promises and the dataset lacks; with --verify every file decoded. "
+                       "Exits 1 when anything is missing or broken.")
     i.add_argument("dir")
-    i.add_argument("--sheet", default=None, help="contact sheet path (default: DIR/inspect.png)")
-    i.add_argument("--samples", type=int, default=16)
+    i.add_argument("--verify", action="store_true", help="decode every image, depth and mask file")
+    i.add_argument("--out", default=None, help="folder for the contact sheet inspect.png (default: DIR)")
+    i.add_argument("--sheet", default=None, help="contact sheet file (overrides --out)")
+    i.add_argument("--samples", type=_count, default=16, help="images on the contact sheet (0: no sheet)")
     i.set_defaults(fn=cmd_inspect)
 
     e = sub.add_parser("export-pvnet", help="export one object to clean-pvnet's custom format")

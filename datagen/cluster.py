@@ -11,6 +11,8 @@ import logging
 import math
 import os
 
+from .config import DatagenError
+
 __all__ = ["dask_client", "ClusterError", "connect_timeout", "DEFAULT_TIMEOUT_S", "ENV_TIMEOUT"]
 
 log = logging.getLogger(__name__)
@@ -19,7 +21,7 @@ DEFAULT_TIMEOUT_S = 20.0
 ENV_TIMEOUT = "DATAGEN_DASK_TIMEOUT_S"
 
 
-class ClusterError(RuntimeError):
+class ClusterError(DatagenError, RuntimeError):
     """The dask scheduler cannot be reached or dask is not installed."""
 
 

@@ -56,7 +56,7 @@ import numpy as np
 
 from . import bop
 from .backgrounds import image_size_from_header
-from .config import FuseConfig, resolve_path
+from .config import DatagenError, FuseConfig, resolve_path
 from .poses import axis_angle_rotation, camera_rotation_to_pixel
 from .scenes import bbox_obj
 from .writer import Frame, Instance, project_points
@@ -79,7 +79,7 @@ _SRC_PAD = 2                      # source crop margin (px) around the mask, for
 _DEFAULT_CACHE_MB = 256.0
 
 
-class ComposeError(ValueError):
+class ComposeError(DatagenError, ValueError):
     """Fusion cannot run: bad fusion settings, a missing or unusable source split. One-line message."""
 
 

@@ -10,6 +10,7 @@ which innovcnn parses with the same :func:`from_dict`; datagen keeps them as pla
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import types
 import typing
@@ -20,7 +21,7 @@ from typing import Any, Optional, Union
 import yaml
 
 __all__ = [
-    "ConfigError", "from_dict", "to_dict", "load_pipeline", "override", "PipelineConfig", "ObjectConfig",
+    "DatagenError", "ConfigError", "from_dict", "to_dict", "load_pipeline", "override", "PipelineConfig", "ObjectConfig",
     "CameraConfig", "KeypointConfig", "RenderConfig", "LightingConfig", "MaterialConfig", "PoseConfig",
     "BackgroundConfig", "SplitConfig", "FuseConfig", "GenerateConfig", "LINEMOD_K",
 ]
@@ -28,8 +29,20 @@ __all__ = [
 LINEMOD_K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]
 
 
-class ConfigError(ValueError):
+class DatagenError(Exception):
+    """Base class of every error datagen reports to its user: bad input or a run that cannot go on. The
+    message is one line naming the file, key or value and the way out; the CLI prints it and exits 2."""
+
+
+class ConfigError(DatagenError, ValueError):
     """A configuration value is missing, unknown or of the wrong type. The message names key and file."""
+
+
+#: largest image side the renderer draws (datagen.render)
+MAX_IMAGE_SIDE = 16384
+#: scene folders have 6-digit names (BOP); per-object splits number object o's scenes o * 1000 + n
+MAX_SCENE_ID = 999_999
+SCENES_PER_OBJECT = 1000
 
 
 # ----------------------------------------------------------------------------------------------- sections
@@ -248,12 +261,44 @@ def to_dict(cfg) -> dict:
     return out
 
 
+class _DuplicateKeyError(yaml.YAMLError):
+    def __init__(self, key, line: int):
+        super().__init__(f"duplicate key {key!r} at line {line}")
+        self.key, self.line = key, line
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a mapping with the same key twice (YAML says keys are unique;
+    PyYAML keeps the last one silently). Keys merged in with ``<<`` may be overridden, as YAML intends."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen = set()
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    new = key not in seen
+                    seen.add(key)
+                except TypeError:          # an unhashable key: SafeLoader reports it
+                    continue
+                if not new:
+                    raise _DuplicateKeyError(key, key_node.start_mark.line + 1)
+        return super().construct_mapping(node, deep=deep)
+
+
 def load_yaml(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: pipeline file not found")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)
+    except _DuplicateKeyError as exc:
+        raise ConfigError(f"{path}: line {exc.line}: duplicate key '{exc.key}' (the later value would "
+                          f"silently win); keep one") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a text file ({exc.reason})") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = f" line {mark.line + 1}" if mark is not None else ""
@@ -281,6 +326,8 @@ def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
     ids = [o.id for o in cfg.objects]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"{where}: duplicate object id in 'objects': {ids}")
+    if cfg.seed < 0:
+        raise ConfigError(f"{where}: 'seed' must be an integer >= 0, got {cfg.seed}")
     for i, o in enumerate(cfg.objects):
         if o.id < 1:
             raise ConfigError(f"{where}: 'objects[{i}].id' must be >= 1, got {o.id}")
@@ -291,11 +338,10 @@ def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
                    ("backgrounds.procedural_pool", cfg.backgrounds.procedural_pool)):
         if n < 0:
             raise ConfigError(f"{where}: '{key}' must be >= 0, got {n}")
-    if cfg.camera.width <= 0 or cfg.camera.height <= 0:
-        raise ConfigError(f"{where}: 'camera.width' and 'camera.height' must be positive")
-    K = cfg.camera.K
-    if len(K) != 3 or any(len(r) != 3 for r in K):
-        raise ConfigError(f"{where}: 'camera.K' must be a 3x3 list of lists")
+    for key, n in (("camera.width", cfg.camera.width), ("camera.height", cfg.camera.height)):
+        if not 1 <= n <= MAX_IMAGE_SIDE:
+            raise ConfigError(f"{where}: '{key}' must be in [1, {MAX_IMAGE_SIDE}] pixels, got {n}")
+    _check_K(cfg.camera.K, where)
     if cfg.keypoints.num_fps < 1:
         raise ConfigError(f"{where}: 'keypoints.num_fps' must be >= 1")
     if cfg.generate.workers < 1:
@@ -314,6 +360,111 @@ def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
         raise ConfigError(f"{where}: 'poses.scene_gt' is required when 'poses.sampler' is 'scene_gt'")
     if cfg.train_fuse.on_low_visibility not in ("redraw", "drop"):
         raise ConfigError(f"{where}: 'train_fuse.on_low_visibility' must be 'redraw' or 'drop'")
+    if not 1 <= cfg.generate.jpeg_quality <= 100:
+        raise ConfigError(f"{where}: 'generate.jpeg_quality' must be in [1, 100], got {cfg.generate.jpeg_quality}")
+    _check_poses(cfg.poses, where)
+    _check_render(cfg.render, where)
+    _check_scene_numbering(cfg, where)
+    if cfg.train_fuse.count > 0 and cfg.train_fuse.source == "train_render" and cfg.train_render.count == 0:
+        raise ConfigError(f"{where}: 'train_fuse.count' is {cfg.train_fuse.count} but 'train_render.count' is 0: "
+                          f"fused images are cut out of the rendered split (train_fuse.source: train_render); "
+                          f"render some images or name another 'train_fuse.source'")
+
+
+def _number(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def _check_K(K, where: str) -> None:
+    if (not isinstance(K, list) or len(K) != 3 or any(not isinstance(r, list) or len(r) != 3 for r in K)
+            or not all(_number(v) for r in K for v in r)):
+        raise ConfigError(f"{where}: 'camera.K' must be a 3x3 list of lists of numbers, got {K!r}")
+    if K[0][0] <= 0 or K[1][1] <= 0:
+        raise ConfigError(f"{where}: 'camera.K' must have focal lengths fx = K[0][0] and fy = K[1][1] > 0 "
+                          f"(pixels), got fx {K[0][0]}, fy {K[1][1]}")
+    if K[1][0] != 0 or K[2] != [0, 0, 1]:
+        raise ConfigError(f"{where}: 'camera.K' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K}")
+
+
+def _pair(value, key: str, where: str, lo: float, hi: float, strict_lo: bool = False) -> None:
+    ok = isinstance(value, list) and len(value) == 2 and all(_number(v) for v in value)
+    if ok:
+        a, b = value
+        ok = (a > lo if strict_lo else a >= lo) and a <= b <= hi
+    if not ok:
+        bound = f"{lo:g} < min" if strict_lo else f"{lo:g} <= min"
+        raise ConfigError(f"{where}: '{key}' must be [min, max] with {bound} <= max <= {hi:g}, got {value!r}")
+
+
+def _check_poses(p: PoseConfig, where: str) -> None:
+    """The pose sampler's settings (datagen.poses checks them again when it builds the sampler)."""
+    _pair(p.distance_mm, "poses.distance_mm", where, 0.0, math.inf, strict_lo=True)
+    _pair(p.elevation_deg, "poses.elevation_deg", where, -90.0, 90.0)
+    _pair(p.inplane_deg, "poses.inplane_deg", where, -math.inf, math.inf)
+    w = p.center_window
+    if (not isinstance(w, list) or len(w) != 4 or not all(_number(v) for v in w)
+            or not (0 <= w[0] <= w[2] <= 1 and 0 <= w[1] <= w[3] <= 1)):
+        raise ConfigError(f"{where}: 'poses.center_window' must be [x0, y0, x1, y1] with 0 <= x0 <= x1 <= 1 and "
+                          f"0 <= y0 <= y1 <= 1, got {w!r}")
+    for key, v in (("poses.min_visible_fraction", p.min_visible_fraction),):
+        if not 0.0 <= v <= 1.0:
+            raise ConfigError(f"{where}: '{key}' must be in [0, 1], got {v}")
+    for key, v in (("poses.jitter_deg", p.jitter_deg), ("poses.jitter_mm", p.jitter_mm)):
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"{where}: '{key}' must be >= 0, got {v}")
+
+
+def _check_render(r: RenderConfig, where: str) -> None:
+    """Lighting and material ranges (datagen.render samples them per image, in the workers)."""
+    if not (math.isfinite(r.edge_blend_px) and r.edge_blend_px >= 0):
+        raise ConfigError(f"{where}: 'render.edge_blend_px' must be >= 0, got {r.edge_blend_px}")
+    if r.recreate_every is not None and r.recreate_every < 0:
+        raise ConfigError(f"{where}: 'render.recreate_every' must be >= 0, got {r.recreate_every}")
+    L, M = r.lighting, r.material
+    _pair(L.ambient, "render.lighting.ambient", where, 0.0, 1.0)
+    _pair(L.num_lights, "render.lighting.num_lights", where, 0, 4)   # pyrender: 4 lights of a kind
+    if any(int(v) != v for v in L.num_lights):
+        raise ConfigError(f"{where}: 'render.lighting.num_lights' must be two integers, got {L.num_lights!r}")
+    _pair(L.intensity, "render.lighting.intensity", where, 0.0, math.inf)
+    _pair(L.point_intensity, "render.lighting.point_intensity", where, 0.0, math.inf)
+    _pair(L.temperature_k, "render.lighting.temperature_k", where, 1000.0, 40000.0)
+    if not 0.0 <= L.point_fraction <= 1.0:
+        raise ConfigError(f"{where}: 'render.lighting.point_fraction' must be in [0, 1], got {L.point_fraction}")
+    _pair(M.metallic, "render.material.metallic", where, 0.0, 1.0)
+    _pair(M.roughness, "render.material.roughness", where, 0.0, 1.0)
+    _pair(M.color_gain, "render.material.color_gain", where, 0.0, math.inf)
+
+
+def scene_count(n_images: int, scene_size: int) -> int:
+    return -(-int(n_images) // int(scene_size))
+
+
+def _check_scene_numbering(cfg: PipelineConfig, where: str) -> None:
+    """Scene folders are 6-digit numbers. The rendered split puts object o's scene n at o * 1000 + n, so it
+    needs object ids <= 999 and at most 1000 scenes per object; the other splits number scenes 0, 1, ...
+    Configs that would overflow or collide are refused here, before anything is rendered."""
+    g = cfg.generate
+    if cfg.train_render.count > 0:
+        for i, o in enumerate(cfg.objects):
+            if o.id * SCENES_PER_OBJECT > MAX_SCENE_ID:
+                raise ConfigError(
+                    f"{where}: 'objects[{i}].id' is {o.id}, but the rendered split puts object o's images in "
+                    f"6-digit scenes o * {SCENES_PER_OBJECT} + n, so object ids must be <= "
+                    f"{MAX_SCENE_ID // SCENES_PER_OBJECT} (renumber the object)")
+        n = scene_count(cfg.train_render.count, g.scene_size)
+        if n > SCENES_PER_OBJECT:
+            need = -(-cfg.train_render.count // SCENES_PER_OBJECT)
+            raise ConfigError(
+                f"{where}: 'train_render.count' {cfg.train_render.count} in scenes of 'generate.scene_size' "
+                f"{g.scene_size} gives {n} scenes per object, but object o's scenes are o * {SCENES_PER_OBJECT} + n "
+                f"(at most {SCENES_PER_OBJECT}, else they collide with the next object's); raise "
+                f"generate.scene_size to >= {need}")
+    for key in ("train_fuse", "test", "val"):
+        n = scene_count(getattr(cfg, key).count, g.scene_size)
+        if n - 1 > MAX_SCENE_ID:
+            raise ConfigError(f"{where}: '{key}.count' {getattr(cfg, key).count} in scenes of "
+                              f"'generate.scene_size' {g.scene_size} gives {n} scenes, more than 6-digit scene "
+                              f"ids allow; raise generate.scene_size")
 
 
 def resolve_path(cfg: PipelineConfig, p: str | None) -> Path | None:

@@ -26,13 +26,14 @@ from tqdm import tqdm
 
 from . import bop
 from . import mesh as meshmod
+from .config import DatagenError
 
 log = logging.getLogger(__name__)
 
 __all__ = ["export_pvnet", "ExportError", "write_ply_metres"]
 
 
-class ExportError(ValueError):
+class ExportError(DatagenError, ValueError):
     """The dataset, object or output folder is not usable for export."""
 
 

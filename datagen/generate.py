@@ -25,6 +25,17 @@ Phases: the rendered, test and val splits first; the fused split cuts out of the
 it runs second. With ``objects`` a subset, the fused split is skipped (with a warning) while the rendered
 split of some pipeline object is unfinished; a later run with ``--resume`` makes it.
 
+Resume: the config (less its run-only keys) and the content digests of the inputs (datagen.inputs: meshes,
+materials, textures, the background photo list) must equal those in ``dataset.yaml``, else the run is refused
+naming what differs. Every finished scene is checked (datagen.integrity: each image's files exist, are not
+empty and end as their format ends); a scene with damaged images is reopened: the markers of its intact shards
+are rebuilt from its JSON files, it goes back to its temporary name, and the shards holding the damaged
+images are made again (the same bytes: an image depends on its seed alone).
+
+Overwrite: only a folder holding a ``dataset.yaml`` written by datagen is cleared, and only of what datagen
+writes (the dataset files, the split folders, ``inspect.png``); anything else is kept and named in a warning.
+A non-empty folder without it is refused. ``--overwrite`` with ``--resume`` is an error.
+
 Disk: after every shard the space still needed is estimated from the bytes written so far (+5 %) and checked
 against the free space; a full disk (ENOSPC, or an image OpenCV failed to write) stops the run with a
 GenerationError; finished scenes and shards are kept for ``--resume``.
@@ -46,6 +57,7 @@ import shutil
 import socket
 import time
 import uuid
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -54,15 +66,18 @@ import yaml
 
 from . import bop
 from . import mesh as meshmod
-from .config import ConfigError, PipelineConfig, to_dict
+from .config import ConfigError, DatagenError, PipelineConfig, resolve_path, to_dict
 from .context import get_context, load_objects
+from .inputs import input_differences, input_digests
+from .integrity import NO_DEPTH_SPLITS, check_scene
 from .writer import make_scene_dirs, write_frame, write_scene_json
 
 log = logging.getLogger(__name__)
 
 __all__ = ["Shard", "ShardResult", "plan_shards", "generate", "GenerationError", "SPLIT_CODES", "image_rng",
            "frame_makers", "prepare_output", "write_dataset_files", "run_shard", "finalize_scene",
-           "pending_shards", "tmp_scene_dir", "config_differences", "RUN_FILE", "RUN_ONLY_KEYS"]
+           "pending_shards", "tmp_scene_dir", "config_differences", "RUN_FILE", "RUN_ONLY_KEYS",
+           "DATASET_ENTRIES", "read_dataset_yaml", "reopen_damaged_scenes"]
 
 SPLIT_CODES = {"train_render": 1, "train_fuse": 2, "test": 3, "val": 4}   # never renumber: they seed images
 PER_OBJECT_SPLITS = ("train_render",)
@@ -72,12 +87,22 @@ RUN_ONLY_KEYS = ("generate.workers", "generate.backend", "generate.scheduler", "
 RUN_FILE = ".datagen_run.json"
 # temporary names of the dataset-level files (atomic writes cut short by a kill)
 _OWN_TMP = ("dataset.yaml.tmp", "camera.json.tmp", "keypoints.json.tmp", RUN_FILE + ".tmp")
+# what a datagen run (and `datagen inspect`) writes at a dataset's root: all that --overwrite deletes
+DATASET_ENTRIES = ("camera.json", "keypoints.json", "models", *SPLIT_CODES, "inspect.png", "inspect.png.tmp",
+                   RUN_FILE, *_OWN_TMP, "dataset.yaml")
 _DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 _DISK_MARGIN = 1.05                  # the estimate of the space still needed, times this
 
 
-class GenerationError(RuntimeError):
+class GenerationError(DatagenError, RuntimeError):
     """Generation cannot go on (disk full, output folder in use, incompatible resume); one-line message."""
+
+
+def _io_error(exc: OSError, what: str = "write") -> GenerationError:
+    """A GenerationError naming the file of an OSError that is not a full disk (read-only, permissions, a
+    file where a folder must be, ...)."""
+    where = exc.filename or "the output folder"
+    return GenerationError(f"cannot {what} {where}: {exc.strerror or exc}")
 
 
 def image_rng(seed: int, obj_id: int, split: str, index: int) -> np.random.Generator:
@@ -264,7 +289,7 @@ def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
     try:
         _check_owner(root, run_id)
         checked = time.monotonic()
-        make_scene_dirs(tmp)
+        make_scene_dirs(tmp, depth=shard.split not in NO_DEPTH_SPLITS)
         for k, im_id in enumerate(shard.im_ids):
             index = shard.first + k
             rng = image_rng(cfg.seed, shard.obj_id, shard.split, index)
@@ -353,21 +378,90 @@ def resolved_config(cfg: PipelineConfig) -> dict:
     return d
 
 
-def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool) -> None:
-    """Check the output folder: empty, or ``overwrite`` (cleared), or ``resume`` with the same config (a
-    dataset made before the val split existed resumes with any ``val`` section: its val split is made)."""
+def read_dataset_yaml(out: Path) -> dict:
+    """The ``dataset.yaml`` of a folder as a mapping; GenerationError (one line, naming the file) when it is
+    missing, unreadable, not YAML (or YAML with tags) or not one written by datagen."""
+    meta = Path(out) / "dataset.yaml"
+    try:
+        text = meta.read_text()
+    except FileNotFoundError:
+        raise GenerationError(f"{out}: no dataset.yaml, so this is not a dataset written by datagen") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise GenerationError(f"{meta}: cannot read it ({getattr(exc, 'strerror', None) or exc})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f" at line {mark.line + 1}" if mark is not None else ""
+        why = " ".join(str(getattr(exc, "problem", None) or exc).split())
+        raise GenerationError(f"{meta}: not a dataset.yaml written by datagen (invalid YAML{line}: {why})") from None
+    if not (isinstance(data, dict) and isinstance(data.get("config"), dict) and "seed" in data
+            and "versions" in data):
+        raise GenerationError(f"{meta}: not a dataset.yaml written by datagen (no config, seed and versions)")
+    return data
+
+
+def _is_datagen_dataset(out: Path) -> bool:
+    try:
+        read_dataset_yaml(out)
+        return True
+    except GenerationError:
+        return False
+
+
+def _clear_dataset(out: Path) -> None:
+    """Delete what datagen writes at ``out`` (DATASET_ENTRIES; ``dataset.yaml`` last, so that a clear cut
+    short by a kill can be done again); other entries are kept and named in a warning."""
+    kept = sorted(p.name for p in out.iterdir() if p.name not in DATASET_ENTRIES)
+    for name in DATASET_ENTRIES:
+        p = out / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+    if kept:
+        log.warning("%s: --overwrite kept %d entr%s datagen did not write: %s", out, len(kept),
+                    "y" if len(kept) == 1 else "ies", ", ".join(kept[:10]) + (" ..." if len(kept) > 10 else ""))
+
+
+def _make_folder(out: Path) -> None:
+    """mkdir -p ``out``; GenerationError naming the obstacle (a file on the way, a read-only or special file
+    system, no permission)."""
+    for parent in [out, *out.parents]:
+        if parent.exists():
+            if not parent.is_dir():
+                raise GenerationError(f"{out}: cannot create the output folder: {parent} is a file, not a folder")
+            break
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GenerationError(f"{out}: cannot create the output folder ({exc.strerror or exc}"
+                              f"{'' if not exc.filename or str(exc.filename) == str(out) else ': ' + str(exc.filename)})"
+                              ) from None
+
+
+def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool,
+                   inputs: dict | None = None) -> None:
+    """Check the output folder: empty, or ``overwrite`` (a datagen dataset: cleared of what datagen wrote),
+    or ``resume`` with the same config and inputs (a dataset made before the val split existed resumes with
+    any ``val`` section: its val split is made; one made before input digests were stored resumes with a
+    warning). ``inputs``: :func:`datagen.inputs.input_digests` of ``cfg`` (computed when None)."""
     out = Path(out)
+    if resume and overwrite:
+        raise GenerationError("--resume and --overwrite exclude each other: --resume continues the dataset in "
+                              "the folder, --overwrite replaces it")
     if out.exists() and not out.is_dir():
         raise GenerationError(f"{out}: output path exists and is not a folder")
     # a run killed right after it claimed the folder leaves only its run file (and maybe a temporary file)
     if out.is_dir() and any(p.name not in (RUN_FILE, *_OWN_TMP) for p in out.iterdir()):
         if overwrite:
-            shutil.rmtree(out)
+            if not _is_datagen_dataset(out):
+                raise GenerationError(f"{out}: --overwrite refused: the folder is not empty and holds no "
+                                      f"dataset.yaml written by datagen, so it is not a dataset of ours; "
+                                      f"delete it yourself or choose another --out")
+            _clear_dataset(out)
         elif resume:
-            meta = out / "dataset.yaml"
-            if not meta.is_file():
-                raise GenerationError(f"{out}: --resume given but the folder has no dataset.yaml")
-            old = yaml.safe_load(meta.read_text()) or {}
+            old = read_dataset_yaml(out)
             new = resolved_config(cfg)
             old_cfg = dict(old.get("config") or {})
             if "val" not in old_cfg and not (out / "val").exists():
@@ -376,15 +470,26 @@ def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool
             if diff:
                 raise GenerationError(f"{out}: --resume refused, the dataset was made with a different config; "
                                       f"keys that differ: {', '.join(diff)}")
+            old_inputs = old.get("inputs")
+            if not isinstance(old_inputs, dict):
+                log.warning("%s: dataset.yaml holds no input digests (made by an older datagen): cannot check "
+                            "that the meshes, textures and backgrounds are those it was made from", out)
+            else:
+                changed = input_differences(old_inputs, input_digests(cfg) if inputs is None else inputs)
+                if changed:
+                    raise GenerationError(f"{out}: --resume refused, input files changed since the dataset was "
+                                          f"made: {'; '.join(changed)}; restore them, or make the dataset "
+                                          f"again with --overwrite")
         else:
             raise GenerationError(f"{out}: output folder is not empty; pass --resume to continue it or "
                                   f"--overwrite to replace it")
-    out.mkdir(parents=True, exist_ok=True)
+    _make_folder(out)
 
 
-def write_dataset_files(cfg: PipelineConfig, out: Path) -> None:
-    """dataset.yaml (first, so that a run killed at once can be resumed), camera.json, models/ (PLY +
-    models_info.json) and keypoints.json. Stray temporary files of a killed run are removed."""
+def write_dataset_files(cfg: PipelineConfig, out: Path, inputs: dict | None = None) -> None:
+    """dataset.yaml (first, so that a run killed at once can be resumed; with the input digests
+    ``inputs``, computed when None), camera.json, models/ (PLY + models_info.json) and keypoints.json. Stray
+    temporary files of a killed run are removed."""
     from . import keypoints as kpmod
     out = Path(out)
     stray = [*(out / n for n in _OWN_TMP), out / "models" / "models_info.json.tmp",
@@ -393,7 +498,8 @@ def write_dataset_files(cfg: PipelineConfig, out: Path) -> None:
         if p.is_file():
             p.unlink()
     meta = {"config": resolved_config(cfg), "seed": cfg.seed, "versions": _versions(),
-            "objects": {o.id: o.name or Path(o.mesh).stem for o in cfg.objects}}
+            "objects": {o.id: o.name or Path(o.mesh).stem for o in cfg.objects},
+            "inputs": input_digests(cfg) if inputs is None else inputs}
     tmp = out / "dataset.yaml.tmp"
     tmp.write_text(yaml.safe_dump(meta, sort_keys=True))
     os.replace(tmp, out / "dataset.yaml")
@@ -421,6 +527,57 @@ def _scene_key(sh: Shard) -> tuple[str, int]:
 
 def _final_dir(root: Path, key: tuple[str, int]) -> Path:
     return Path(root) / key[0] / f"{key[1]:06d}"
+
+
+def _scene_entries(scene: Path) -> dict[int, dict]:
+    """{im_id: {"gt", "camera", "info", "kpts"}} read back from a finished scene's JSON files (the shard
+    marker format)."""
+    parts = {"scene_gt.json": "gt", "scene_camera.json": "camera", "scene_gt_info.json": "info",
+             "scene_kpts.json": "kpts"}
+    data = {key: bop.load_json(scene / name, keys_to_int=True) for name, key in parts.items()}
+    return {im_id: {key: data[key][im_id] for key in parts.values()} for im_id in data["gt"]}
+
+
+def reopen_damaged_scenes(root: Path, by_scene: dict) -> dict[str, list[str]]:
+    """Check every finished scene of ``by_scene`` ({(split, scene_id): [Shard, ...]}) with
+    :func:`datagen.integrity.check_scene`; a scene with damaged or missing files goes back to its temporary
+    name with the done markers of its intact shards (rebuilt from its JSON files), so that the shards holding
+    the damaged images are made again and the scene is finalised anew. Returns {"split/scene": [problem, ...]}
+    of the scenes reopened.
+
+    Kill-safe: the markers are written inside the finished scene before it is renamed; a kill before the
+    rename leaves a finished scene that is still damaged (found again next time), one after it a temporary
+    scene with markers for its intact shards only."""
+    reopened = {}
+    for key, shards in by_scene.items():
+        final = _final_dir(root, key)
+        if not final.is_dir():
+            continue
+        chk = check_scene(final, depth=key[0] not in NO_DEPTH_SPLITS, root=Path(root))
+        if chk.ok:
+            continue
+        problems = chk.problems()
+        entries = {}
+        if not chk.scene_problems:
+            try:
+                entries = _scene_entries(final)
+            except bop.BopError:
+                entries = {}
+        redo = 0
+        for sh in shards:
+            ids = set(sh.im_ids)
+            if ids <= set(entries) and not ids & set(chk.images):
+                bop.write_json_atomic(_done_marker(final, sh.first), {i: entries[i] for i in sh.im_ids})
+            else:
+                redo += sh.count
+        tmp = tmp_scene_dir(root, *key)
+        if tmp.exists():                    # a stray temporary copy (an orphaned worker's): the scene wins
+            shutil.rmtree(tmp)
+        os.replace(final, tmp)
+        log.warning("%s: %d damaged or missing file(s) (%s%s); making its %d image(s) in the affected shards "
+                    "again", final, len(problems), problems[0], ", ..." if len(problems) > 1 else "", redo)
+        reopened[f"{key[0]}/{key[1]:06d}"] = problems
+    return reopened
 
 
 def pending_shards(root: Path, shards: list[Shard]) -> list[Shard]:
@@ -496,12 +653,14 @@ class _Progress:
 class _Job:
     """One generate() call on a claimed folder: the shard plan, what is left, scene finalisation."""
 
-    def __init__(self, cfg: PipelineConfig, root: Path, objects: list[int] | None, run_id: str):
-        self.cfg, self.root, self.objects, self.run_id = cfg, root, objects, run_id
+    def __init__(self, cfg: PipelineConfig, root: Path, objects: list[int] | None, run_id: str,
+                 inputs: dict | None = None):
+        self.cfg, self.root, self.objects, self.run_id, self.inputs = cfg, root, objects, run_id, inputs
         self.shards = plan_shards(cfg, objects)
         self.by_scene: dict[tuple[str, int], list[Shard]] = {}
         for sh in self.shards:
             self.by_scene.setdefault(_scene_key(sh), []).append(sh)
+        self.repaired = reopen_damaged_scenes(root, self.by_scene)
         self.todo = pending_shards(root, self.shards)
         self.total = sum(sh.count for sh in self.shards)
         self.pending = sum(sh.count for sh in self.todo)
@@ -539,7 +698,7 @@ class _Job:
         from tqdm import tqdm
 
         cfg, root = self.cfg, self.root
-        write_dataset_files(cfg, root)
+        write_dataset_files(cfg, root, self.inputs)
         for key in self.by_scene:            # scenes whose shards all finished before an interruption
             self.maybe_finalize(key)
         self.defer_fusion_if_waiting()
@@ -554,7 +713,11 @@ class _Job:
         phases = {"render": [sh for sh in self.todo if sh.split != "train_fuse"],
                   "fuse": [sh for sh in self.todo if sh.split == "train_fuse"]}
         try:
-            with par_ctx:
+            with par_ctx, warnings.catch_warnings():
+                # a shard that fails stops the run with its own one-line error: joblib's note that it cancelled
+                # the other shards in flight says nothing more
+                warnings.filterwarnings("ignore", message=r".*tasks which were still being processed by the "
+                                        r"workers have been cancelled", category=UserWarning)
                 for name, phase in phases.items():
                     if not phase:
                         continue
@@ -574,7 +737,8 @@ class _Job:
         rate = round(prog.written / secs, 2) if secs > 0 and prog.written else 0.0
         summary = {"images": prog.counts, "written": prog.written, "already_done": self.total - self.pending,
                    "seconds": round(secs, 2), "images_per_s": rate, "out": str(root), "phase_seconds": phase_s,
-                   "skipped": self.skipped, "workers": prog.worker_summary()}
+                   "skipped": self.skipped, "workers": prog.worker_summary(),
+                   "repaired": {k: len(v) for k, v in self.repaired.items()}}
         log.info("generated %d images (%s) in %.1f s, %.1f images/s; %d already done%s", prog.written,
                  ", ".join(f"{k}: {v}" for k, v in prog.counts.items()) or "none", secs, rate,
                  summary["already_done"], "".join(f"; {k} skipped" for k in self.skipped))
@@ -586,18 +750,48 @@ def _unfinished_render_objects(root: Path, cfg: PipelineConfig) -> list[int]:
     return sorted({sh.obj_id for sh in all_render if not _final_dir(root, _scene_key(sh)).is_dir()})
 
 
+def _preflight(cfg: PipelineConfig, ctx) -> None:
+    """Settings that cannot work, caught in the parent before anything is written: the fusion settings, a
+    missing fusion source, and a pose sampler that finds no acceptable pose (e.g. a mesh 1000 times too large
+    for its ``units``)."""
+    from .poses import PoseSamplingError
+    if cfg.train_fuse.count:
+        from .compose import check_fuse_config
+        check_fuse_config(cfg.train_fuse)
+        if cfg.train_fuse.source != "train_render" and not resolve_path(cfg, cfg.train_fuse.source).is_dir():
+            raise ConfigError(f"'train_fuse.source': {resolve_path(cfg, cfg.train_fuse.source)}: BOP split "
+                              f"folder not found")
+    if not (cfg.train_render.count or cfg.test.count or cfg.val.count):
+        return
+    for i, o in enumerate(cfg.objects):
+        try:
+            ctx.samplers[o.id].sample(np.random.default_rng([int(cfg.seed), int(o.id), 0xF11]))
+        except PoseSamplingError as exc:
+            m = ctx.meshes[o.id]
+            hint = ""
+            if not 1.0 <= m.diameter <= max(cfg.poses.distance_mm):
+                hint = (f"; the object is {m.diameter:.4g} mm across read with units '{m.units_in_file}': check "
+                        f"'objects[{i}].units'")
+            raise PoseSamplingError(f"objects[{i}] (id {o.id}, {m.path}): {exc}{hint}") from None
+
+
 def generate(cfg: PipelineConfig, out: str | Path | None = None, objects: list[int] | None = None,
              resume: bool = False, overwrite: bool = False, progress: bool = True,
              dask_timeout_s: float | None = None) -> dict:
     """Generate the dataset of ``cfg`` into ``out`` (default ``cfg.output``).
 
-    ``objects``: ids whose rendered split is made (default all). ``dask_timeout_s``: how long a dask
+    ``objects``: ids whose rendered split is made (default all). ``resume``: continue the dataset in ``out``
+    (same config and inputs; damaged images of finished scenes are made again). ``overwrite``: replace the
+    dataset in ``out`` (only a folder with a datagen ``dataset.yaml``). ``dask_timeout_s``: how long a dask
     scheduler may take to answer (default: env DATAGEN_DASK_TIMEOUT_S, else 20 s).
 
     Returns a summary: {"images": {split: n written}, "written": n, "already_done": n, "seconds": s,
     "images_per_s": r, "out": path, "phase_seconds": {...}, "skipped": {split: reason}, "workers":
-    [{"pid", "shards", "lp_num_threads", "renderers"}, ...]}."""
+    [{"pid", "shards", "lp_num_threads", "renderers"}, ...], "repaired": {"split/scene": n damaged files}}."""
     root = Path(out or cfg.output)
+    if resume and overwrite:
+        raise GenerationError("--resume and --overwrite exclude each other: --resume continues the dataset in "
+                              "the folder, --overwrite replaces it")
     known = {o.id for o in cfg.objects}
     if objects:
         bad = [o for o in objects if o not in known]
@@ -605,14 +799,26 @@ def generate(cfg: PipelineConfig, out: str | Path | None = None, objects: list[i
             raise ConfigError(f"--objects: unknown object id(s) {bad}; the pipeline has {sorted(known)}")
         objects = sorted(set(objects))
     cfg = dataclasses.replace(cfg, output=str(root))   # workers find the dataset root through cfg.output
-    get_context(cfg)               # meshes, samplers, backgrounds: bad input fails before anything is written
-    if root.is_dir():
-        _refuse_if_in_use(root)
-    prepare_output(cfg, root, resume, overwrite)
-    run_id = _claim_run(root)
+    ctx = get_context(cfg)         # meshes, samplers, backgrounds: bad input fails before anything is written
+    _preflight(cfg, ctx)
+    inputs = input_digests(cfg)
+    created = not root.exists()
+    try:
+        if root.is_dir():
+            _refuse_if_in_use(root)
+        prepare_output(cfg, root, resume, overwrite, inputs)
+        run_id = _claim_run(root)
+    except OSError as exc:
+        if created:                          # the folder this call made: leave nothing behind
+            with contextlib.suppress(OSError):
+                (root / (RUN_FILE + ".tmp")).unlink(missing_ok=True)
+                root.rmdir()
+        if exc.errno in _DISK_FULL:
+            raise _disk_full_error(Path(exc.filename) if exc.filename else root, exc) from None
+        raise _io_error(exc) from None
     client = None
     try:
-        job = _Job(cfg, root, objects, run_id)
+        job = _Job(cfg, root, objects, run_id, inputs)
         # connect (or start the LocalCluster) before writing anything: an unreachable scheduler fails at once
         client, par_ctx = (_parallel(cfg, max(1, cfg.generate.workers), dask_timeout_s) if job.todo
                            else (None, contextlib.nullcontext()))
@@ -620,8 +826,9 @@ def generate(cfg: PipelineConfig, out: str | Path | None = None, objects: list[i
     except OSError as exc:
         if exc.errno in _DISK_FULL:
             raise _disk_full_error(Path(exc.filename) if exc.filename else root, exc) from None
-        raise
+        raise _io_error(exc) from None
     finally:
         if client is not None:
             _close_client(client, own_cluster=cfg.generate.scheduler is None)
-        _release_run(root, run_id)
+        with contextlib.suppress(OSError):
+            _release_run(root, run_id)

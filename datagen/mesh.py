@@ -31,9 +31,11 @@ from PIL import Image
 from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.distance import cdist
 
+from .config import DatagenError
+
 __all__ = [
     "MeshError", "Mesh", "load_mesh", "diameter", "models_info_entry", "write_bop_ply", "sample_texture",
-    "mesh_vertex_colors", "UNITS_TO_MM",
+    "mesh_vertex_colors", "mesh_input_files", "UNITS_TO_MM",
 ]
 
 log = logging.getLogger(__name__)
@@ -42,10 +44,12 @@ UNITS_TO_MM = {"mm": 1.0, "m": 1000.0}
 # A bounding-box diagonal below this (in file units) is taken as metres when units are not given: no object
 # meant for pose estimation is under 10 mm across, and none is 10 m across.
 _GUESS_METRES_BELOW = 10.0
+# In millimetres, a bounding-box diagonal outside this range is warned about: the units are likely wrong
+_PLAUSIBLE_MM = (1.0, 10_000.0)
 _FORMATS = (".ply", ".obj")
 
 
-class MeshError(ValueError):
+class MeshError(DatagenError, ValueError):
     """A mesh file is missing, unreadable or unusable; the message names the file."""
 
 
@@ -184,13 +188,18 @@ def load_mesh(path: str | Path, units: Optional[str] = None, texture: str | Path
             raise MeshError(f"{path}: has no UV coordinates, so the texture {texture} cannot be attached")
         tex = _read_texture(Path(texture), path)
 
+    diag = float(np.linalg.norm(verts.max(axis=0) - verts.min(axis=0)))
     if units is None:
-        diag = float(np.linalg.norm(verts.max(axis=0) - verts.min(axis=0)))
         units = "m" if diag < _GUESS_METRES_BELOW else "mm"
         log.warning("%s: units not given; guessed '%s' from the bounding-box diagonal %.4g (file units); "
                     "set units: mm or m to silence this", path, units, diag)
     scale = UNITS_TO_MM[units]
     verts = verts * scale
+    diag_mm = diag * scale
+    if not _PLAUSIBLE_MM[0] <= diag_mm <= _PLAUSIBLE_MM[1]:
+        other = "mm" if units == "m" else "m"
+        log.warning("%s: the object is %.4g mm across (bounding-box diagonal) read with units '%s'; if the "
+                    "file is in %s, set units: %s", path, diag_mm, units, other, other)
 
     if tex is not None and render_split is not None:
         r_verts, r_faces, r_uv = render_split
@@ -287,6 +296,21 @@ def _read_obj(path: Path, data: bytes, texture_given: bool):
     if len(images) > 1 and any(not np.array_equal(images[0], im) for im in images[1:]):
         raise MeshError(f"{path}: uses several texture images; one texture per mesh is supported")
     tex = images[0] if images else None
+    if not texture_given:
+        # trimesh drops a material file or texture it cannot find or read without a word: check them, as a
+        # missing `texture:` is checked, and read a texture trimesh did not (e.g. one in a sibling folder)
+        mtl, textures = _obj_materials(path, text)
+        if mtl is not None and not mtl.is_file():
+            if uv is not None:
+                raise MeshError(f"{mtl}: material file not found (mtllib of mesh {path}, which has texture "
+                                f"coordinates); restore it, or name the texture with 'texture:'")
+            log.warning("%s: material file %s (mtllib) not found; the mesh renders without it", path, mtl)
+        for line_no, tex_path in textures:
+            if not tex_path.is_file():
+                raise MeshError(f"{tex_path}: texture file not found (map_Kd at line {line_no} of {mtl}, for "
+                                f"mesh {path})")
+        if tex is None and textures:
+            tex = _read_texture(textures[0][1], path)
 
     split = None
     if uv is not None and (tex is not None or texture_given):
@@ -301,6 +325,62 @@ def _read_obj(path: Path, data: bytes, texture_given: bool):
         if all(u is not None and len(u) == len(g["vertices"]) for u, g in zip(uvs, g2)):
             split = (s_verts, s_faces, np.concatenate([np.asarray(u, dtype=np.float64)[:, :2] for u in uvs]))
     return verts, faces, colors, uv, tex, split
+
+
+def _strip_comment(line: str) -> str:
+    return line.split("#", 1)[0].strip()
+
+
+def _map_kd_path(rest: str, folders: Sequence[Path]) -> Path:
+    """The file of a ``map_Kd`` statement (``rest``: what follows the keyword, options allowed): the first
+    candidate that exists (the whole rest as a name, then its last word), relative to ``folders`` in turn;
+    else the whole rest in the first folder."""
+    names = [rest]
+    if len(rest.split()) > 1:
+        names.append(rest.split()[-1])
+    cands = [Path(n) if Path(n).is_absolute() else f / n for n in names for f in folders]
+    return Path(os.path.normpath(next((c for c in cands if c.is_file()), cands[0])))
+
+
+def _obj_materials(path: Path, text: str) -> tuple[Optional[Path], list]:
+    """(the OBJ's material file or None, [(line number, texture path), ...] of its ``map_Kd`` statements).
+
+    As trimesh, the first ``mtllib`` statement counts, relative to the OBJ's folder; a texture is looked up
+    relative to the material file's folder, then the OBJ's."""
+    mtl = None
+    for line in text.splitlines():
+        parts = _strip_comment(line).split(None, 1)
+        if len(parts) == 2 and parts[0] == "mtllib":
+            name = parts[1].strip()
+            mtl = Path(name) if Path(name).is_absolute() else path.parent / name
+            break
+    if mtl is None or not mtl.is_file():
+        return mtl, []
+    try:
+        mtl_text = mtl.read_bytes().decode("utf-8", errors="replace")
+    except OSError as exc:
+        raise MeshError(f"{mtl}: cannot read material file ({exc.strerror})") from None
+    textures = []
+    for k, line in enumerate(mtl_text.splitlines(), 1):
+        parts = _strip_comment(line).split(None, 1)
+        if len(parts) == 2 and parts[0].lower() == "map_kd":
+            textures.append((k, _map_kd_path(parts[1].strip(), [mtl.parent, path.parent])))
+    return mtl, textures
+
+
+def mesh_input_files(path: str | Path, texture: str | Path | None = None) -> list[Path]:
+    """The files a mesh is made of: the mesh file, and for an OBJ its material file and the textures that
+    one names (those that exist), then ``texture`` when given. For digests of a pipeline's inputs."""
+    path = Path(path)
+    files = [path]
+    if path.suffix.lower() == ".obj" and path.is_file():
+        mtl, textures = _obj_materials(path, path.read_bytes().decode("utf-8", errors="replace"))
+        if mtl is not None and mtl.is_file():
+            files.append(mtl)
+            files += [t for _, t in textures if t.is_file()]
+    if texture is not None:
+        files.append(Path(texture))
+    return files
 
 
 def _read_ply(path: Path, data: bytes):

@@ -25,6 +25,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from datagen.bop import load_scene_gt
+from datagen.config import DatagenError
 
 __all__ = [
     "PoseSamplingError", "PoseSample", "look_at_rotation", "inplane_rotation", "random_inplane_rotation",
@@ -39,7 +40,7 @@ logger = logging.getLogger(__name__)
 VISIBILITY_POINTS = 2000
 
 
-class PoseSamplingError(ValueError):
+class PoseSamplingError(DatagenError, ValueError):
     """No acceptable pose was found, or the sampler's settings are invalid. The message names the settings."""
 
 

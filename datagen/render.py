@@ -39,6 +39,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from .config import DatagenError
+
 __all__ = [
     "RendererError", "RENDERERS", "available_backends", "resolve_platform", "Renderer", "RenderOutput",
     "get_renderer", "Light", "Lighting", "default_lighting", "sample_lighting", "sample_material",
@@ -58,7 +60,7 @@ DEFAULT_MATERIAL = {"metallic": 0.0, "roughness": 0.7, "color_gain": 1.0}
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
-class RendererError(ValueError, RuntimeError):
+class RendererError(DatagenError, ValueError, RuntimeError):
     """A GL platform is unknown or cannot start, or a render request is invalid. One line, naming the
     platform or value and the fix."""
 
@@ -220,11 +222,50 @@ _CLASSES = {}
 
 
 def _gl_classes():
-    """pyrender subclasses, defined once pyrender is imported: the camera and the framebuffer handling."""
+    """pyrender subclasses, defined once pyrender is imported: the camera, the framebuffer handling and the
+    scene (nodes in a fixed order)."""
     if _CLASSES:
         return _CLASSES["camera"], _CLASSES["renderer"]
     import pyrender
     from OpenGL import GL
+
+    class FixedOrderScene(pyrender.Scene):
+        """pyrender's Scene with its lights and meshes handed to the renderer in the order they were added.
+
+        pyrender keeps nodes in sets and gives the renderer ``light_nodes`` as a set union, whose iteration
+        order follows the nodes' hashes (their memory addresses). The shader adds the lights up in the
+        order they were bound, and float addition is not associative, so a frame with two or more lights of
+        one kind (summed onto the other kind's light) came out a pixel level apart in a few pixels depending
+        on what the process had allocated before, i.e. on which images its worker had rendered and when.
+        Here every node gets a sequence number when added,
+        and ``light_nodes`` / ``mesh_nodes`` are lists in that order, so the same frame gives the same bytes
+        in any process, whatever it rendered before."""
+
+        def __init__(self, *args, **kwargs):
+            self._node_seq = {}
+            self._next_seq = 0
+            super().__init__(*args, **kwargs)
+
+        def add_node(self, node, parent_node=None):
+            super().add_node(node, parent_node=parent_node)
+            if node not in self._node_seq:
+                self._node_seq[node] = self._next_seq
+                self._next_seq += 1
+
+        def _remove_node(self, node):
+            super()._remove_node(node)
+            self._node_seq.pop(node, None)
+
+        def _ordered(self, nodes):
+            return sorted(nodes, key=self._node_seq.__getitem__)
+
+        @property
+        def light_nodes(self):
+            return self._ordered(self.point_light_nodes | self.spot_light_nodes | self.directional_light_nodes)
+
+        @property
+        def mesh_nodes(self):
+            return self._ordered(self._mesh_nodes)
 
     class OpenCVCamera(pyrender.camera.Camera):
         """Pinhole camera from an OpenCV ``K`` (3, 3) px, skew allowed, pixel centres at integers."""
@@ -345,7 +386,7 @@ def _gl_classes():
             color = None if flags & pyrender.RenderFlags.DEPTH_ONLY else _read_color(GL, w, h)
             return color, depth
 
-    _CLASSES["camera"], _CLASSES["renderer"] = OpenCVCamera, FBORenderer
+    _CLASSES["camera"], _CLASSES["renderer"], _CLASSES["scene"] = OpenCVCamera, FBORenderer, FixedOrderScene
     return OpenCVCamera, FBORenderer
 
 
@@ -676,7 +717,7 @@ class Renderer:
         self._pr = self._ctx.pyrender
         camera_cls, self._gl_cls = _gl_classes()
         self._camera = camera_cls(np.eye(3), self.znear, self.zfar)
-        self._scene = self._pr.Scene(bg_color=np.zeros(4), ambient_light=np.zeros(3))
+        self._scene = _CLASSES["scene"](bg_color=np.zeros(4), ambient_light=np.zeros(3))
         self._scene.add(self._camera, pose=_CV_TO_GL)
         self._objects: dict = {}
         self._light_nodes: list = []

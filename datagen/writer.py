@@ -112,8 +112,10 @@ def write_frame(scene: Path, im_id: int, frame: Frame, jpeg_quality: int = 95) -
     return {"gt": gts, "camera": bop.camera_entry(frame.K, depth_scale), "info": infos, "kpts": kpts}
 
 
-def make_scene_dirs(scene: Path) -> None:
-    for sub in ("rgb", "depth", "mask", "mask_visib"):
+def make_scene_dirs(scene: Path, depth: bool = True) -> None:
+    """The image folders of a scene: rgb/, depth/ (unless ``depth`` is False: fused images have none), mask/,
+    mask_visib/."""
+    for sub in ("rgb", "depth", "mask", "mask_visib") if depth else ("rgb", "mask", "mask_visib"):
         (Path(scene) / sub).mkdir(parents=True, exist_ok=True)
 
 

@@ -89,14 +89,33 @@ def test_test_split_has_every_object_with_true_occlusion(dataset):
 
 
 def test_bop_toolkit_style_reading(dataset):
-    """bop_toolkit's inout.load_scene_gt converts with np.array(...).reshape((3, 3)) / ((3, 1)): same here."""
+    """bop_toolkit's inout.load_scene_gt / load_scene_camera convert with np.array(...).reshape((3, 3)) /
+    ((3, 1)) and int(im_id): read that way, every split gives the poses, cameras and keypoints that datagen's
+    own reader gives, and rotations that are rotations."""
     root, _, _ = dataset
-    scene = bop.list_scenes(root / "train_render")[0]
-    raw = json.loads((scene / "scene_gt.json").read_text())
-    for im, insts in raw.items():
-        for g in insts:
-            np.array(g["cam_R_m2c"], np.float64).reshape((3, 3))
-            np.array(g["cam_t_m2c"], np.float64).reshape((3, 1))
+    cam = json.loads((root / "camera.json").read_text())
+    K_file = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]], np.float64)
+    kp3 = bop.load_keypoints(root / "keypoints.json")
+    checked = 0
+    for split in ("train_render", "test"):
+        ours = {(r.scene_id, r.im_id): r for r in bop.load_split(root / split)}
+        for scene in bop.list_scenes(root / split):
+            raw_gt = json.loads((scene / "scene_gt.json").read_text())
+            raw_cam = json.loads((scene / "scene_camera.json").read_text())
+            for im, insts in raw_gt.items():
+                rec = ours[(int(scene.name), int(im))]
+                K = np.array(raw_cam[im]["cam_K"], np.float64).reshape((3, 3))
+                assert np.array_equal(K, rec.K) and np.allclose(K, K_file, rtol=0, atol=1e-9)
+                assert [g["obj_id"] for g in insts] == [i.obj_id for i in rec.instances]
+                for g, inst in zip(insts, rec.instances):
+                    R = np.array(g["cam_R_m2c"], np.float64).reshape((3, 3))
+                    t = np.array(g["cam_t_m2c"], np.float64).reshape((3, 1))
+                    assert np.array_equal(R, inst.R_m2c) and np.array_equal(t[:, 0], inst.t_m2c)
+                    assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.linalg.det(R) == pytest.approx(1.0)
+                    uv, _ = cv2.projectPoints(kp3[g["obj_id"]], cv2.Rodrigues(R)[0], t, K, None)
+                    assert np.abs(uv.reshape(-1, 2) - inst.kpts_2d).max() < 1e-6
+                    checked += 1
+    assert checked == 12 + 2 * 2                                    # 6 rendered x 2 objects, 2 test x 2
 
 
 def test_shard_plan_covers_every_image_once(tmp_path):
@@ -128,9 +147,9 @@ def test_non_empty_output_needs_resume_or_overwrite(tmp_path):
     r = _cli("generate", p, "--out", out)
     _one_line_error(r, "not empty")
     assert sorted(x.name for x in out.iterdir()) == ["keep.txt"]
-    r = _cli("generate", p, "--out", out, "--overwrite")
-    assert r.returncode == 0, r.stderr
-    assert not (out / "keep.txt").exists() and (out / "train_render").is_dir()
+    r = _cli("generate", p, "--out", out, "--overwrite")          # not a dataset of ours: left alone
+    _one_line_error(r, "--overwrite refused")
+    assert sorted(x.name for x in out.iterdir()) == ["keep.txt"]
 
 
 def test_missing_mesh_is_one_line_and_writes_nothing(tmp_path):
