@@ -1,4 +1,4 @@
-"""Shared fixtures. ``shared_data`` is ../shared/data (skipped where a clone has none)."""
+"""Shared fixtures. ``shared_data`` is ../shared/data (skipped where a clone has none; a failure under CI)."""
 import os
 from pathlib import Path
 
@@ -13,8 +13,18 @@ os.environ.setdefault("LP_NUM_THREADS", "2")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ.get("DATAGEN_GL_PLATFORM", "egl"))
 
 
+def shared_data_dir(path: Path = SHARED_DATA) -> Path:
+    """``path`` if it is a folder; otherwise the test fails where the environment sets ``CI`` (a CI run must
+    not pass by skipping what needs the data) and is skipped elsewhere (a clone without the data)."""
+    if path.is_dir():
+        return path
+    ci = os.environ.get("CI", "").strip().lower()
+    if ci not in ("", "0", "false", "no"):
+        pytest.fail(f"{path} is absent and CI={os.environ['CI']} is set: the tests that need it cannot run",
+                    pytrace=False)
+    pytest.skip(f"{path} is absent")
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    if not SHARED_DATA.is_dir():
-        pytest.skip("../shared/data is absent")
-    return SHARED_DATA
+    return shared_data_dir()

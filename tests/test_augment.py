@@ -40,6 +40,16 @@ def _centroid(gray, x, y, r=5):
 # ---------------------------------------------------------------------------------------- convention
 
 
+def test_transform_points_is_the_affine_map():
+    """transform_points against explicit arithmetic: x' = a x + b y + c, y' = d x + e y + f, for 2x3 and 3x3."""
+    M = np.array([[0.8, -0.3, 12.5], [0.25, 1.1, -4.0]])
+    pts = np.array([[0.0, 0.0], [10.0, -2.0], [639.5, 479.5]])
+    ref = np.array([[M[0, 0] * x + M[0, 1] * y + M[0, 2], M[1, 0] * x + M[1, 1] * y + M[1, 2]] for x, y in pts])
+    np.testing.assert_allclose(transform_points(M, pts), ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(transform_points(np.vstack([M, [0, 0, 1]]), pts), ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ref, cv2.transform(pts.reshape(-1, 1, 2), M).reshape(-1, 2), atol=1e-9)
+
+
 def test_resize_affine_is_extent_preserving_with_integer_centres():
     B = resize_affine((480, 640), (120, 160))
     np.testing.assert_allclose(B[:2], [[0.25, 0, -0.375], [0, 0.25, -0.375]])
@@ -115,7 +125,8 @@ def test_keypoints_follow_image_content(decode):
     checked = 0
     for seed in range(6):
         out, _, kp_out, M = augment(img, mask, kp, np.random.default_rng(seed), (120, 160), cfg, reduction=f)
-        np.testing.assert_allclose(kp_out, transform_points(M, kp))
+        # against OpenCV's own affine transform of the points (not transform_points, which augment uses)
+        np.testing.assert_allclose(kp_out, cv2.transform(kp.reshape(-1, 1, 2), M).reshape(-1, 2), atol=1e-9)
         assert abs(np.linalg.det(M[:, :2])) != pytest.approx(1 / 16)  # an actual scale/rotation was drawn
         for (x, y) in kp_out:
             if 6 <= x <= 160 - 7 and 6 <= y <= 120 - 7:

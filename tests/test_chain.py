@@ -1,4 +1,4 @@
-"""The chain closes: render -> true field -> voting -> PnP gives back the pose (ADD < 1% of the diameter)."""
+"""The chain closes: render -> true field -> voting -> PnP gives back the pose (ADD < 2e-5 of the diameter)."""
 import cv2
 import numpy as np
 import pytest
@@ -36,4 +36,6 @@ def test_render_field_vote_pnp_recovers_pose(tmp_path):
             R, t = solve_pnp(kp3[oid], kp[b].double().numpy(), r.K, cov=cov[b].double().numpy())
             errs.append(add(R, t, r.instances[0].R_m2c, r.instances[0].t_m2c, pts))
         worst[oid] = max(errs) / info[oid]["diameter"]
-    assert all(v < 0.01 for v in worst.values()), worst
+    # measured: at most 1.8e-6 of the diameter (float32 voting); allowed 2e-5, a 10x margin. Keypoint labels
+    # half a pixel off cost 0.7 to 1.0 % of d, which the old bound (1 % of d) let through for two objects.
+    assert all(v < 2e-5 for v in worst.values()), worst

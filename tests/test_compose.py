@@ -59,7 +59,7 @@ def _objects(folder: Path) -> list:
 def _config(objects: list, output: Path, **fuse) -> PipelineConfig:
     d = {"objects": objects, "output": str(output), "camera": {"width": 640, "height": 480, "K": LINEMOD_K},
          "poses": {"distance_mm": [450.0, 800.0]}, "train_render": {"count": 20},
-         "train_fuse": {"count": 10, **fuse}, "test": {"count": 0},
+         "train_fuse": {"count": 10, **fuse}, "test": {"count": 0}, "val": {"count": 0},
          "generate": {"workers": 1, "scene_size": 20, "shard_size": 10}}
     return from_dict(PipelineConfig, d)
 
@@ -532,7 +532,8 @@ def test_generated_fused_split_is_exact(fused_dataset):
             _assert_matches_render(_fresh_mask(ctx, ins.obj_id, ins.R_m2c, ins.t_m2c), masks[j])
             rvec, _ = cv2.Rodrigues(ins.R_m2c)
             ref, _ = cv2.projectPoints(kp3[ins.obj_id], rvec, ins.t_m2c, K_LM, None)
-            assert np.abs(kpts[rec.im_id][j]["kpts_2d"] - ref.reshape(-1, 2)).max() < 0.5
+            # measured 3e-13 px; 1e-6 px as for the other keypoint checks here (0.5 px let a half-pixel bug by)
+            assert np.abs(kpts[rec.im_id][j]["kpts_2d"] - ref.reshape(-1, 2)).max() < 1e-6
             nearer = np.zeros_like(masks[j])
             for k, other in enumerate(rec.instances):
                 if other.t_m2c[2] < ins.t_m2c[2]:

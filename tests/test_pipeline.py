@@ -1,5 +1,6 @@
 """innovcnn's stages on tiny data: train both models, evaluate, report, ablation; stages resume."""
 import json
+import math
 import subprocess
 import sys
 
@@ -9,9 +10,10 @@ import yaml
 from bop_fixture import write_tiny_bop
 from datagen.config import load_pipeline
 from innovcnn.pipeline import ablation_stage, evaluate_stage, runs_root, train_stage
+from innovcnn.train import load_checkpoint
 
 TINY = {"epochs": 20, "max_steps": 2, "batch_size": 4, "height": 64, "width": 80, "net_width": 0.25,
-        "num_workers": 0, "val_every": 1, "val_images": 4, "splits": ["train_render"]}
+        "num_workers": 0, "val_every": 1, "val_images": 4, "splits": ["train_render"], "log_every": 1}
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +41,8 @@ def test_stages_report_and_resume(pipeline):
     train_stage(cfg, "innov", data, runs, progress=False)            # done.json: not trained again
     assert ck.stat().st_mtime_ns == mtime
     lines = [json.loads(l) for l in (runs / "pvnet" / "obj_000001" / "metrics.jsonl").read_text().splitlines()]
-    assert any("val" in l for l in lines) or all("loss" in l for l in lines)
+    steps = [l for l in lines if "loss" in l]                      # log_every 1: one line per optimiser step
+    assert [l["step"] for l in steps] == [1, 2] and all(math.isfinite(l["loss"]) for l in steps), lines
     rep = evaluate_stage(cfg, data, runs, progress=False)
     md = (runs / "report" / "report.md").read_text()
     assert "| box |" in md and "ADD(-S)" in md and "Settings" in md
@@ -49,6 +52,16 @@ def test_stages_report_and_resume(pipeline):
     assert set(table) == {"pipeline", "no_autoencoder", "backprop_end"}
     assert table["no_autoencoder"]["settings"]["autoencoder"] is False
     assert "| no_autoencoder |" in (runs / "report" / "ablation.md").read_text()
+    # what each variant was trained with, read from its own checkpoint (not from the report's table)
+    trained = {name: load_checkpoint((runs if name == "pipeline" else runs / "ablation" / name) / "innov" /
+                                     "obj_000001" / "checkpoint.pt", "innov") for name in table}
+    for name, ck in trained.items():
+        tc = ck["meta"]["train_config"]
+        assert (tc["autoencoder"], tc["backprop"]) == {"pipeline": (True, "each"), "no_autoencoder": (False, "each"),
+                                                       "backprop_end": (True, "end")}[name], name
+        assert any(k.startswith("autoencoder.") for k in ck["model"]) is tc["autoencoder"], name
+        # max_steps 2 with T = 2: 'each' steps twice on the first batch, 'end' once per batch (two batches)
+        assert (ck["meta"]["step"], ck["meta"]["batch_in_epoch"]) == (2, 1 if tc["backprop"] == "each" else 2), name
 
 
 def test_cli_missing_checkpoint_is_one_line(pipeline, tmp_path):

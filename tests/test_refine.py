@@ -113,3 +113,26 @@ def test_update_true_follows_the_true_gradient():
     innov_step(Spy(), torch.optim.SGD(net.parameters(), lr=0.0), img, X0, Xgt, mask, tc)
     for t, X in enumerate(seen):
         assert torch.allclose(X, Xgt + 0.5 ** t * (X0 - Xgt), atol=1e-6)
+
+
+def test_refine_leaves_every_pixel_outside_the_mask_unchanged():
+    """F is non-zero everywhere; the state moves inside the mask only, at every iteration (the update is
+    masked), and X0's values outside the mask are dropped (the state lives in the mask)."""
+    g = torch.Generator().manual_seed(3)
+    B, C, H, W = 2, 6, 12, 16
+    mask = torch.rand(B, H, W, generator=g) > 0.5
+    inside = mask[:, None].expand(B, C, H, W)
+    X0 = torch.randn(B, C, H, W, generator=g) * inside
+    drift = torch.randn(B, C, H, W, generator=g) + 0.5
+
+    def F(X):
+        return 0.2 * X + drift                                   # non-zero outside the mask too
+
+    states = []
+    res = refine(X0, mask, F, alpha=0.3, t_max=6, tol=0.0, callback=lambda t, X, active: states.append(X.clone()))
+    assert len(states) == 7 and int(res.iterations.min()) == 6
+    for X in states + [res.X]:
+        assert torch.equal(X[~inside], X0[~inside])              # zero before, zero after: not one pixel moved
+    assert bool((res.X[inside] != X0[inside]).all())             # while every pixel inside did
+    noisy = refine(X0 + 5.0 * ~inside, mask, F, alpha=0.3, t_max=6, tol=0.0)
+    assert torch.equal(noisy.X, res.X)                           # values outside the mask never enter
