@@ -61,7 +61,6 @@ class PVNetTrainConfig:
     val_every_steps: int = 0           # also validate every this many steps (0: off)
     val_images: int = 64
     val_pose: bool = True              # validation also votes, solves PnP and scores ADD(-S) (PVNet)
-    select_best: bool = False          # keep the checkpoint of the best val ADD(-S) AUC as best.pt
     max_steps: int = 0                 # stop after this many optimiser steps in all (0: epochs decide)
     device: str = "auto"               # auto | cpu | cuda
     precision: str = "auto"            # auto | fp32 | bf16 | fp16 (autocast; losses and voting stay fp32)

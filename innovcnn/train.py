@@ -66,10 +66,20 @@ def config_differences(old: dict, new: dict) -> list[str]:
 
 
 def data_digest(root: str | Path) -> str | None:
-    """sha1 of the dataset's ``dataset.yaml`` (a datagen dataset's resolved config and seed), or None."""
+    """sha1 of what defines a datagen dataset's content in its ``dataset.yaml``: the resolved config, the seed
+    and the input digests (not the package versions, the output path or the worker settings); None for a
+    dataset without one (or one that cannot be read)."""
     import hashlib
     p = Path(root) / "dataset.yaml"
-    return hashlib.sha1(p.read_bytes()).hexdigest() if p.is_file() else None
+    try:
+        meta = yaml.safe_load(p.read_text())
+    except (OSError, yaml.YAMLError):
+        return None
+    if not isinstance(meta, dict):
+        return None
+    conf = {k: v for k, v in (meta.get("config") or {}).items() if k not in ("output", "generate")}
+    key = {"config": conf, "seed": meta.get("seed"), "inputs": meta.get("inputs")}
+    return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
 
 
 class TrainError(ValueError):
@@ -459,7 +469,6 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                                                           "data": str(data_root),
                                                           "data_digest": data_digest(data_root)}, sort_keys=True))
     metrics = open(rdir / "metrics.jsonl", "a") if rank == 0 else None
-    gen = torch.Generator().manual_seed(tc.seed + 1000 * step)
     t_start = time.perf_counter()
     val_s = 0.0                        # time spent validating, left out of the training time
     first_loss = last_loss = None
@@ -496,6 +505,10 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                         if tc.init == "pvnet":
                             X0, _ = pvnet_initial_state(pvnet, b["img"], b["mask"], prec)
                         else:
+                            # noise from (seed, epoch, batch) alone: a resumed run draws what an
+                            # uninterrupted one does
+                            gen = torch.Generator().manual_seed(int(np.random.SeedSequence(
+                                [tc.seed, epoch, bi, 5]).generate_state(1)[0]))
                             X0 = gt_noise_state(b["mask"], b["kpts_2d"], tc.noise, gen)
                     recs, n_steps = innov_step(model, optimizer, b["img"], X0, b["vertex"], b["mask"], tc, scaler, prec)
                     rec = {k: float(np.mean([r[k] for r in recs])) for k in recs[0]}

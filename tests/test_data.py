@@ -134,7 +134,7 @@ def test_sample_contents_and_projection_with_output_K(bop):
               "index": (), "img_raw": (3, 120, 160)}
     for k, shape in shapes.items():
         assert tuple(s[k].shape) == shape, k
-    assert s["img"].dtype == torch.float32 and s["mask"].dtype == torch.int64 and s["img_raw"].dtype == torch.uint8
+    assert s["img"].dtype == torch.float32 and s["mask"].dtype == torch.uint8 and s["img_raw"].dtype == torch.uint8
     assert int(s["index"]) == 4 and int(s["obj_id"]) == 1
     raw = s["img_raw"].numpy().astype(np.float32) / 255
     ref = (raw - IMAGENET_MEAN[:, None, None]) / IMAGENET_STD[:, None, None]

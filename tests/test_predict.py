@@ -23,7 +23,7 @@ def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("pred")
     data, runs = root / "data", root / "runs"
     write_tiny_bop(data, n_images=16, split="train_render", seed=4)
-    write_tiny_bop(data, n_images=6, split="test", seed=4)
+    write_tiny_bop(data, n_images=8, split="test", seed=4)
     common = dict(batch_size=8, lr=3e-3, height=64, width=80, splits=["train_render"], num_workers=0,
                   val_every=0, net_width=0.25)
     pv = PVNetTrainConfig(max_steps=1, **common)     # near its random start: noisy masks, some poses
@@ -38,7 +38,7 @@ def trained(tmp_path_factory):
 @pytest.mark.parametrize("refine", [False, True])
 def test_predict_gives_the_evaluation_poses(trained, refine):
     data, runs = trained
-    ev = EvaluateConfig(alpha=0.002, t_max=3, batch_size=1, overlays=0)     # small steps: poses stay found
+    ev = EvaluateConfig(alpha=1e-4, t_max=2, batch_size=1, overlays=0)      # small steps: poses stay found
     res = evaluate_object(data, 1, runs / "pvnet" / "obj_000001" / "checkpoint.pt", ev, progress=False,
                           innov_ckpt=(runs / "innov" / "obj_000001" / "checkpoint.pt") if refine else None)
     rows = res["innov" if refine else "pvnet"]
@@ -48,12 +48,13 @@ def test_predict_gives_the_evaluation_poses(trained, refine):
     for i, r in enumerate(rows):
         info = ds.info(i)
         _, (e,) = pred.predict_file(info["rgb"], info["K"], seed_index=i)
-        assert (e["R"] is None) == (r["R"] is None), i
+        assert e["reason"] == r["reason"], i                # the same failure, e.g. "pnp: ... 7 keypoints"
         assert e["refined"] == refine
         if e["R"] is not None:
             np.testing.assert_allclose(e["R"], r["R"], atol=1e-6)
             np.testing.assert_allclose(e["t"], r["t"], atol=1e-4)
-            compared += 1
+        if e["reason"] is None or e["reason"].startswith("pnp"):
+            compared += 1                                   # voting ran on a field and placed keypoints
     assert compared >= 1                                  # not vacuous
 
 

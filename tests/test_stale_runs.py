@@ -14,7 +14,7 @@ from innovcnn.train import load_checkpoint
 @pytest.fixture()
 def setup(tmp_path):
     data = write_tiny_bop(tmp_path / "data", n_images=8, split="train_render", seed=1)
-    (data / "dataset.yaml").write_text("seed: 1\n")
+    (data / "dataset.yaml").write_text("seed: 1\nversions: {torch: '2.13'}\n")
 
     def pipeline(**pvnet):
         p = tmp_path / "p.yaml"
@@ -46,7 +46,9 @@ def test_changed_settings_are_refused_then_restart_trains(setup, capsys):
 def test_changed_data_is_refused(setup, capsys):
     data, runs, pipeline = setup
     assert _train(pipeline(), runs) == 0
-    (data / "dataset.yaml").write_text("seed: 2\n")
+    (data / "dataset.yaml").write_text("seed: 1\nversions: {torch: '2.14'}\n")   # other packages: same data
+    assert _train(pipeline(), runs) == 0
+    (data / "dataset.yaml").write_text("seed: 2\nversions: {torch: '2.14'}\n")
     assert _train(pipeline(), runs) != 0
     assert "the data" in capsys.readouterr().err
 

@@ -79,13 +79,32 @@ def test_tiny_pvnet_loss_halves(tiny_data, tmp_path):
     assert ck["meta"]["step"] == 50 and ck["meta"]["num_keypoints"] == 9
 
 
-def test_resume_continues_from_same_step(tiny_data, tmp_path):
+def test_resume_continues_from_same_step(tiny_data, tmp_path, monkeypatch):
+    """A run killed in its second epoch resumes from the checkpoint of the first (step 8) to the same weights
+    as an uninterrupted run; the cosine schedule makes any misplaced step visible."""
+    import innovcnn.train as T
     a, b = tmp_path / "a", tmp_path / "b"
-    train("pvnet", tiny_data, a, 1, _cfg(max_steps=12), progress=False)       # uninterrupted: 12 steps
-    train("pvnet", tiny_data, b, 1, _cfg(max_steps=5), progress=False)        # interrupted after 5
+    cfg = _cfg(max_steps=12, lr_schedule="cosine", lr_min=1e-5)
+    train("pvnet", tiny_data, a, 1, cfg, progress=False)                    # uninterrupted: 12 steps
+    calls = []
+    real = T.backward_step
+
+    def dies_at_step_10(*args, **kw):
+        calls.append(1)
+        if len(calls) == 10:
+            raise KeyboardInterrupt("killed")
+        return real(*args, **kw)
+
+    monkeypatch.setattr(T, "backward_step", dies_at_step_10)
+    with pytest.raises(KeyboardInterrupt):
+        train("pvnet", tiny_data, b, 1, cfg, progress=False)                # 8 batches an epoch: saved at 8
+    monkeypatch.setattr(T, "backward_step", real)
+    assert load_checkpoint(b / "pvnet" / "obj_000001" / "checkpoint.pt")["meta"]["step"] == 8
+    with pytest.raises(TrainError, match="cannot resume with other settings"):
+        train("pvnet", tiny_data, b, 1, _cfg(max_steps=13), resume=True, progress=False)
     with pytest.raises(TrainError, match="--resume"):
-        train("pvnet", tiny_data, b, 1, _cfg(max_steps=12), progress=False)
-    s = train("pvnet", tiny_data, b, 1, _cfg(max_steps=12), resume=True, progress=False)
+        train("pvnet", tiny_data, b, 1, cfg, progress=False)
+    s = train("pvnet", tiny_data, b, 1, cfg, resume=True, progress=False)
     assert s["steps"] == 12
     wa = load_checkpoint(a / "pvnet" / "obj_000001" / "checkpoint.pt")["model"]
     wb = load_checkpoint(b / "pvnet" / "obj_000001" / "checkpoint.pt")["model"]
