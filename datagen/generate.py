@@ -225,9 +225,15 @@ def _release_run(root: Path, run_id: str) -> None:
 
 
 def _check_owner(root: Path, run_id: str | None) -> None:
+    """Stop a shard whose run no longer owns the folder; end a worker process whose run's main process, on
+    this host, is gone (killed with -9: nothing would ever collect the worker's results)."""
     if run_id is None:
         return
     cur = _read_run(root)
+    if cur and cur.get("run_id") == run_id and cur.get("host") == socket.gethostname() \
+            and isinstance(cur.get("pid"), int) and cur["pid"] != os.getpid() and not _pid_alive(cur["pid"]):
+        log.warning("%s: the run's main process (pid %d) is gone; worker %d stops", root, cur["pid"], os.getpid())
+        os._exit(1)
     if not cur or cur.get("run_id") != run_id:
         raise GenerationError(f"{root}: the output folder was taken over by another run "
                               f"(pid {cur.get('pid') if cur else '?'}); this run's shard stops")

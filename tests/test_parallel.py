@@ -182,8 +182,12 @@ def test_sigkill_then_resume_is_byte_identical(reference, work):
             time.sleep(0.01)
         assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
         orphans = _descendants(proc.pid)
-        os.kill(proc.pid, signal.SIGKILL)          # the parent only: its loky workers live on as orphans
+        os.kill(proc.pid, signal.SIGKILL)          # the parent only: its loky workers are orphans now
         proc.wait()
+        deadline = time.monotonic() + 10            # they notice at their next owner check (0.25 s) and end
+        while time.monotonic() < deadline and any(_alive(pid) for pid in orphans):
+            time.sleep(0.05)
+        assert orphans and not [pid for pid in orphans if _alive(pid)], "orphaned workers still running"
         finished = list(out.glob("*/[0-9]*/scene_gt.json"))
         assert len(finished) < len(list(ref.glob("*/[0-9]*/scene_gt.json"))), "killed too late to test resume"
         assert (out / RUN_FILE).is_file()
