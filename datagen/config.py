@@ -250,7 +250,18 @@ def from_dict(cls: type, data: dict, where: str = "<config>", prefix: str = ""):
         if item_cls is not None:
             value = [_check(v, item_cls, f"{key}[{i}]", where) for i, v in enumerate(value)]
         kwargs[name] = value
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except ValueError as exc:        # a section's own value check (__post_init__): name the file and the key
+        msg = str(exc)
+        section = prefix.rstrip(".")
+        if section and msg.startswith(section.rsplit(".", 1)[-1] + "."):
+            msg = section.rsplit(".", 1)[0] + "." + msg if "." in section else msg
+        elif section:
+            msg = f"{section}: {msg}"
+        raise ConfigError(f"{where}: {msg}") from None
 
 
 def to_dict(cfg) -> dict:

@@ -77,3 +77,12 @@ def test_ablation_variant_names_stay_inside(setup, tmp_path, name):
     with pytest.raises(ConfigError, match="variant name"):
         ablation_stage(load_pipeline(p), data, runs)
     assert not (tmp_path / "x").exists()
+
+
+def test_section_value_errors_name_the_file_and_key(tmp_path, capsys):
+    p = tmp_path / "bad.yaml"
+    p.write_text(yaml.safe_dump({"output": str(tmp_path / "o"), "objects": [{"id": 1, "mesh": "unused.ply"}],
+                                 "pvnet": {"augment": {"scale": [2, 1]}}}))
+    assert innovcnn_main(["-q", "train", str(p), "--model", "pvnet"]) != 0
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and str(p) in err and "pvnet.augment.scale" in err
