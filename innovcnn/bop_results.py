@@ -14,12 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InnovcnnError
+
 __all__ = ["BopResultsError", "result_name", "write_bop19_csv", "read_bop19_csv", "rows_from_evaluation"]
 
 HEADER = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
 
 
-class BopResultsError(ValueError):
+class BopResultsError(InnovcnnError):
     """A results file cannot be written or read; one line naming the file."""
 
 

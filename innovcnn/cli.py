@@ -13,17 +13,8 @@ __all__ = ["main", "build_parser"]
 
 
 def _expected() -> tuple:
-    from .data import DatasetError
-    from .evaluate import EvaluationError
-    from .train import TrainError
-    from .bop_results import BopResultsError
-    errs = [TrainError, DatasetError, EvaluationError, BopResultsError]
-    try:
-        from .metrics import UnitsError
-        errs.append(UnitsError)
-    except ImportError:
-        pass
-    return tuple(errs)
+    from .errors import InnovcnnError
+    return (InnovcnnError,)
 
 
 def _load(args):

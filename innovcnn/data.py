@@ -34,6 +34,7 @@ from datagen.bop import BopError, iter_split, load_keypoints
 from datagen.targets import vector_field
 from innovcnn.augment import AugmentConfig, augment as augment_sample, sample_zoom_affine
 from innovcnn.fields import vector_field_torch as batch_vector_field  # the loader's name for it
+from .errors import InnovcnnError
 
 __all__ = ["DatasetError", "PoseDataset", "IMAGENET_MEAN", "IMAGENET_STD", "batch_vector_field", "normalize_image",
            "jpeg_reduction",
@@ -50,7 +51,7 @@ _REDUCED_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMR
 _JPEG_SUFFIXES = (".jpg", ".jpeg")
 
 
-class DatasetError(ValueError):
+class DatasetError(InnovcnnError):
     """The dataset cannot serve the request (missing split, object, file; inconsistent keypoints)."""
 
 

@@ -34,6 +34,7 @@ from .pnp import PnPError, solve_pnp
 from .refine import network_innovation, refine
 from .train import load_checkpoint, model_from_checkpoint, resolve_device
 from .voting import ransac_voting, voting_failures
+from .errors import InnovcnnError
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +42,7 @@ __all__ = ["ObjectModel", "load_object_model", "pose_from_field", "score_pose", 
            "evaluate_models", "load_models", "LoadedModels", "zoom_affines", "EvaluationError"]
 
 
-class EvaluationError(ValueError):
+class EvaluationError(InnovcnnError):
     """Evaluation cannot start (no data, no checkpoint, units that disagree); one line."""
 
 

@@ -13,6 +13,8 @@ import math
 from typing import Any, Mapping, Optional, Union
 
 import numpy as np
+
+from .errors import InnovcnnError
 from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
@@ -28,7 +30,7 @@ EXTENT_RATIO = (0.1, 10.0)
 DISTANCE_RATIO = (0.05, 300.0)
 
 
-class UnitsError(ValueError):
+class UnitsError(InnovcnnError):
     """Model points, translation and diameter disagree in units (e.g. a metre mesh with mm poses)."""
 
 

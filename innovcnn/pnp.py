@@ -24,6 +24,8 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from .errors import InnovcnnError
+
 log = logging.getLogger(__name__)
 
 __all__ = ["PnPError", "solve_pnp", "METHODS"]
@@ -32,7 +34,7 @@ METHODS = ("uncertainty", "iterative", "epnp")
 MIN_POINTS = 4
 
 
-class PnPError(ValueError):
+class PnPError(InnovcnnError):
     """No pose can be computed (too few usable keypoints, or the solver failed); score as a failure."""
 
 

@@ -38,6 +38,7 @@ from .nets.innovation import InnovationCNN
 from .nets.pvnet import PVNet
 from .nets.resnet import resolve_backbone_weights
 from .precision import Precision, resolve_precision
+from .errors import InnovcnnError
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +83,7 @@ def data_digest(root: str | Path) -> str | None:
     return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
 
 
-class TrainError(ValueError):
+class TrainError(InnovcnnError):
     """Training cannot start: bad data, bad checkpoint, unavailable device. One-line message."""
 
 

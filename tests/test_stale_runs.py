@@ -86,3 +86,16 @@ def test_section_value_errors_name_the_file_and_key(tmp_path, capsys):
     assert innovcnn_main(["-q", "train", str(p), "--model", "pvnet"]) != 0
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and str(p) in err and "pvnet.augment.scale" in err
+
+
+def test_one_error_base_class():
+    from innovcnn.bop_results import BopResultsError
+    from innovcnn.data import DatasetError
+    from innovcnn.errors import InnovcnnError
+    from innovcnn.evaluate import EvaluationError
+    from innovcnn.metrics import UnitsError
+    from innovcnn.nets.resnet import WeightsUnavailable
+    from innovcnn.pnp import PnPError
+    from innovcnn.train import TrainError
+    for cls in (BopResultsError, DatasetError, EvaluationError, UnitsError, WeightsUnavailable, PnPError, TrainError):
+        assert issubclass(cls, InnovcnnError) and issubclass(cls, ValueError), cls

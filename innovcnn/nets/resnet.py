@@ -25,6 +25,8 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
+from ..errors import InnovcnnError
+
 __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
@@ -280,7 +282,7 @@ def load_torchvision_weights(model: ResNet18, path: str | os.PathLike, conv1: st
 IMAGENET_RESNET18_URL = "https://download.pytorch.org/models/resnet18-f37072fd.pth"   # torchvision's IMAGENET1K_V1
 
 
-class WeightsUnavailable(ValueError):
+class WeightsUnavailable(InnovcnnError):
     """``backbone_weights: imagenet`` where the file is neither cached nor downloadable; one line."""
 
 

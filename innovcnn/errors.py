@@ -1,0 +1,11 @@
+"""The one error base class of innovcnn: every error it raises for bad input, data, checkpoints or devices
+derives from :class:`InnovcnnError` (and from ValueError, as before), so the ``innovcnn`` command catches them
+all and prints one line."""
+
+from __future__ import annotations
+
+__all__ = ["InnovcnnError"]
+
+
+class InnovcnnError(ValueError):
+    """Bad input, data, checkpoint or device; the message is one line naming what is at fault."""
