@@ -28,3 +28,15 @@ def shared_data_dir(path: Path = SHARED_DATA) -> Path:
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     return shared_data_dir()
+
+
+@pytest.fixture
+def run(capsys):
+    """``datagen -q ARGS`` in this process: (exit code, stdout, stderr)."""
+    from datagen import cli
+
+    def go(*args):
+        rc = cli.main(["-q", *map(str, args)])
+        out, err = capsys.readouterr()
+        return rc, out, err
+    return go

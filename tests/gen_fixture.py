@@ -29,3 +29,6 @@ def small_pipeline(tmp_path: Path, rendered: int = 6, fused: int = 0, test: int 
 
 def small_config(tmp_path: Path, **kw):
     return load_pipeline(small_pipeline(tmp_path, **kw))
+
+# a 160x120 camera for fast generation tests (LINEMOD's K scaled by a quarter, rounded)
+SMALL_CAM = {"width": 160, "height": 120, "K": [[143.1, 0.0, 81.3], [0.0, 143.4, 60.5], [0.0, 0.0, 1.0]]}

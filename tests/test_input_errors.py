@@ -11,21 +11,11 @@ from datagen import cli
 from datagen.config import ConfigError, load_pipeline
 from datagen.generate import generate
 from datagen.mesh import MeshError, load_mesh
-from gen_fixture import OBJECTS, small_pipeline
+from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
-CAM = {"width": 160, "height": 120, "K": [[143.1, 0.0, 81.3], [0.0, 143.4, 60.5], [0.0, 0.0, 1.0]]}
+CAM = SMALL_CAM
 TINY = dict(rendered=2, test=0, camera=CAM, poses={"distance_mm": [250.0, 400.0]},
             generate={"workers": 1, "scene_size": 2, "shard_size": 1})
-
-
-@pytest.fixture
-def run(capsys):
-    """``datagen -q ARGS`` in this process: (exit code, stdout, stderr)."""
-    def go(*args):
-        rc = cli.main(["-q", *map(str, args)])
-        out, err = capsys.readouterr()
-        return rc, out, err
-    return go
 
 
 def one_line(res, *needles) -> str:

@@ -11,11 +11,11 @@ import pytest
 from datagen import cli
 from datagen.config import load_pipeline
 from datagen.generate import generate
-from gen_fixture import OBJECTS, small_pipeline
+from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
 pytestmark = pytest.mark.gl
 
-CAM = {"width": 160, "height": 120, "K": [[143.1, 0.0, 81.3], [0.0, 143.4, 60.5], [0.0, 0.0, 1.0]]}
+CAM = SMALL_CAM
 
 
 @pytest.fixture(scope="module")

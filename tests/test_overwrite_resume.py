@@ -7,27 +7,15 @@ from pathlib import Path
 import pytest
 import yaml
 
-from datagen import cli
 from datagen.config import load_pipeline
 from datagen.generate import GenerationError, generate
-from gen_fixture import OBJECTS, small_pipeline
+from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
 pytestmark = pytest.mark.gl
 
-CAM = {"width": 160, "height": 120,
-       "K": [[143.1, 0.0, 81.3], [0.0, 143.4, 60.5], [0.0, 0.0, 1.0]]}
+CAM = SMALL_CAM
 SMALL = dict(rendered=4, test=2, camera=CAM, poses={"distance_mm": [250.0, 400.0]},
              generate={"workers": 1, "scene_size": 4, "shard_size": 2})
-
-
-@pytest.fixture
-def run(capsys):
-    """``datagen -q ARGS`` in this process: (exit code, stdout, stderr)."""
-    def go(*args):
-        rc = cli.main(["-q", *map(str, args)])
-        out, err = capsys.readouterr()
-        return rc, out, err
-    return go
 
 
 def _one_line_error(res, *needles):
