@@ -293,8 +293,13 @@ class _Loader:
         if workers > 0:
             from torch.utils.data import DataLoader
             from .data import worker_init_fn
+            import multiprocessing as mp
+            # forkserver: a worker forked from this process after its OpenMP pool has run can deadlock in
+            # its first torch call (seen here in worker_init_fn's set_num_threads)
+            ctx = mp.get_context("forkserver") if "forkserver" in mp.get_all_start_methods() else None
             self.dl = DataLoader(ds, batch_sampler=self.sampler, num_workers=workers, collate_fn=collate,
-                                 worker_init_fn=worker_init_fn, persistent_workers=True, pin_memory=pin)
+                                 worker_init_fn=worker_init_fn, persistent_workers=True, pin_memory=pin,
+                                 multiprocessing_context=ctx)
 
     def epoch(self, epoch: int, batches: list):
         """Iterate the collated ``batches`` (index arrays) of ``epoch``."""
