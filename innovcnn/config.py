@@ -159,19 +159,14 @@ def learning_rate(c: PVNetTrainConfig, epoch: int, step: int = 0, steps_per_epoc
     segment runs at ``lr_min``; cosine reaches ``lr_min`` at the last step. ``warmup_steps`` ramp linearly
     from ``lr / 10`` first."""
     gamma = 0.5 if c.lr_schedule == "halve" else c.lr_gamma
-    if c.max_steps:
-        total = c.max_steps
-        p = min(max(step, 0) / max(total - 1, 1), 1.0)
-        if c.lr_schedule == "cosine":
-            lr = c.lr_min + (c.lr - c.lr_min) * 0.5 * (1.0 + math.cos(math.pi * p))
-        else:
-            drops = max(1, math.ceil(math.log(c.lr_min / c.lr) / math.log(gamma))) if gamma < 1 else 0
-            k = min(int(p * (drops + 1)), drops)
-            lr = max(c.lr * gamma ** k, c.lr_min)
-    elif c.lr_schedule == "cosine":
-        total = max(c.epochs * steps_per_epoch, 1)
-        p = min(max(step, 0) / max(total - 1, 1), 1.0)
+    total = c.max_steps or max(c.epochs * steps_per_epoch, 1)
+    p = min(max(step, 0) / max(total - 1, 1), 1.0)           # progress through the run, 0 .. 1
+    if c.lr_schedule == "cosine":
         lr = c.lr_min + (c.lr - c.lr_min) * 0.5 * (1.0 + math.cos(math.pi * p))
+    elif c.max_steps:
+        drops = max(1, math.ceil(math.log(c.lr_min / c.lr) / math.log(gamma))) if gamma < 1 else 0
+        k = min(int(p * (drops + 1)), drops)
+        lr = max(c.lr * gamma ** k, c.lr_min)
     else:
         lr = max(c.lr * gamma ** (epoch // c.lr_step), c.lr_min)
     if c.warmup_steps and step < c.warmup_steps:

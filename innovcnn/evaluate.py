@@ -317,22 +317,21 @@ def evaluate_models(models: LoadedModels, ds: PoseDataset, order: list, obj: Obj
                     "R": p["R"], "t": p["t"], "time_s": seconds}
 
         t_pv = (time.perf_counter() - t_batch) / len(samples)
+        scores0 = [score_pose(p["R"], p["t"], *gts[b], K_src[b], obj) for b, p in enumerate(poses0)]
         for b, p in enumerate(poses0):
-            res_pv.append(row(b, p, sd0[b], score_pose(p["R"], p["t"], *gts[b], K_src[b], obj), t_pv))
+            res_pv.append(row(b, p, sd0[b], scores0[b], t_pv))
         posesT = poses0
         if innov is not None:
             curve_batch, curve_batch_time = {}, []
 
             def on_iter(t, X, active):
+                if t == 0:                      # X(0): PVNet's poses and scores, already computed
+                    curve_batch[0] = (sd0, scores0, poses0)
                 if t not in record_ts or t == 0:
-                    if t == 0:
-                        curve_batch[0] = (sd0, [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj)
-                                                for b, q in enumerate(poses0)], poses0)
                     return
                 t_cb0 = time.perf_counter()
                 sds = _sd(X, pmask, kpts_gt)
-                poses = (pose_from_field(pmask, X, obj.kpts_3d, K_out, ev, voting_generator(dev, ev.seed, s0, t))
-                         if t else poses0)
+                poses = pose_from_field(pmask, X, obj.kpts_3d, K_out, ev, voting_generator(dev, ev.seed, s0, t))
                 curve_batch[t] = (sds, [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj)
                                         for b, q in enumerate(poses)], poses)
                 curve_batch_time.append(time.perf_counter() - t_cb0)
