@@ -14,10 +14,11 @@ def _smooth_l1(d: float, beta: float) -> float:
     return 0.5 * a * a / beta if a < beta else a - 0.5 * beta
 
 
-def _reference(pred, target, mask, beta):
-    """Plain python loops: per image sum over mask pixels and channels / (C * mask pixels), batch mean."""
+def _reference(pred, target, mask, beta, norm="image"):
+    """Plain python loops: per image sum over mask pixels and channels / (C * mask pixels), batch mean; with
+    ``norm="batch"`` the batch's sum / (C * the batch's mask pixels)."""
     B, C, H, W = pred.shape
-    total = 0.0
+    total, all_num, all_px = 0.0, 0.0, 0.0
     for b in range(B):
         num, npx = 0.0, 0.0
         for i in range(H):
@@ -29,6 +30,9 @@ def _reference(pred, target, mask, beta):
                 for c in range(C):
                     num += m * _smooth_l1(float(pred[b, c, i, j] - target[b, c, i, j]), beta)
         total += num / (C * npx) if npx > 0 else 0.0
+        all_num, all_px = all_num + num, all_px + npx
+    if norm == "batch":
+        return all_num / (C * all_px) if all_px > 0 else 0.0
     return total / B
 
 
@@ -52,6 +56,19 @@ def test_masked_smooth_l1_matches_loop(small, beta):
     # (B, 1, H, W) masks and 0/1 float masks give the same value.
     assert math.isclose(masked_smooth_l1(pred, target, mask[:, None], beta).item(), got.item(), rel_tol=1e-12)
     assert math.isclose(masked_smooth_l1(pred, target, mask.double(), beta).item(), got.item(), rel_tol=1e-12)
+
+
+@pytest.mark.parametrize("beta", [1.0, 0.1])
+def test_masked_smooth_l1_batch_normalisation(small, beta):
+    """clean-pvnet's normalisation: one sum over the batch over C x the batch's mask pixels; differs from the
+    per-image mean when masks differ in size; an all-empty batch gives 0."""
+    pred, target, mask = small
+    got = masked_smooth_l1(pred, target, mask, beta=beta, norm="batch")
+    assert math.isclose(got.item(), _reference(pred, target, mask, beta, "batch"), rel_tol=1e-12)
+    assert abs(got.item() - masked_smooth_l1(pred, target, mask, beta=beta).item()) > 1e-3
+    assert masked_smooth_l1(pred, target, torch.zeros_like(mask), norm="batch").item() == 0.0
+    with pytest.raises(ValueError, match="norm"):
+        masked_smooth_l1(pred, target, mask, norm="pixel")
 
 
 def test_masked_smooth_l1_fractional_weights(small):
