@@ -10,12 +10,15 @@ schedule is compressed into the step budget so that the learning rate reaches ``
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Optional
 
 from datagen.config import ConfigError, PipelineConfig, from_dict
 
 from .augment import AugmentConfig
+from .losses import LOSS_NORMS
+from .sources import parse_train_sources
 from .precision import PRECISIONS
 
 __all__ = ["PVNetTrainConfig", "InnovTrainConfig", "EvaluateConfig", "ZoomConfig", "load_sections",
@@ -55,6 +58,8 @@ class PVNetTrainConfig:
     height: int = 120                  # training resolution (a quarter of 640x480)
     width: int = 160
     splits: list = field(default_factory=lambda: ["train_render", "train_fuse"])
+    # BOP splits to train on instead of `splits`: [{root, split, weight}]; root left out: the generated data
+    train_sources: list = field(default_factory=list)
     objects: list = field(default_factory=list)   # object ids to train; empty: every object of the pipeline
     num_workers: int = 2
     val_every: int = 5                 # epochs; 0: never. Validation reads the `val` split (never `test`)
@@ -69,6 +74,8 @@ class PVNetTrainConfig:
     seed: int = 0
     net_width: float = 1.0             # channel multiplier (1.0 is the paper's net; small only for CPU tests)
     log_every: int = 20                # steps between metrics.jsonl lines
+    loss_beta: float = 1.0             # smooth-L1 transition of the field loss (0: L1)
+    loss_norm: str = "image"           # image: per-image mask normalisation; batch: over the batch (clean-pvnet)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     zoom: ZoomConfig = field(default_factory=ZoomConfig)
 
@@ -108,8 +115,48 @@ class EvaluateConfig:
     pnp: str = "uncertainty"           # uncertainty | iterative | epnp
     seed: int = 0
     test_targets: Optional[str] = None  # BOP test_targets_bop19.json for real splits
+    data: Optional[dict] = None        # {root, split}: the dataset scored (default: the generated one, `split`)
+    min_visib_fract: Optional[float] = None   # instances scored: visib_fract >= this (None: 0.1 with `data`, else 0)
+    image_lists: dict = field(default_factory=dict)   # obj_id -> text file of the image ids scored (LINEMOD splits)
     precision: str = "auto"            # of the networks at test time (voting and PnP stay fp32)
     zoom: bool = True                  # the zoomed second pass when the PVNet was trained with zoom.prob > 0
+
+
+def _check_evaluate_data(ev: "EvaluateConfig", base_dir: str, where: str) -> None:
+    """Check ``evaluate.data``, ``min_visib_fract`` and ``image_lists``; resolve their paths against the
+    pipeline file's folder (``data`` becomes {root: absolute path, split})."""
+    def resolve(p: str) -> str:
+        q = Path(p).expanduser()
+        return str((q if q.is_absolute() else Path(base_dir) / q).resolve())
+    if ev.data is not None:
+        if not isinstance(ev.data, dict) or not isinstance(ev.data.get("root"), str) or \
+                set(ev.data) - {"root", "split"}:
+            raise ConfigError(f"{where}: 'evaluate.data' must be a mapping {{root, split}} with root a folder, "
+                              f"got {ev.data!r}")
+        split = ev.data.get("split", ev.split)
+        if not isinstance(split, str) or not split or "/" in split:
+            raise ConfigError(f"{where}: 'evaluate.data.split' must be a split folder name, got {split!r}")
+        ev.data = {"root": resolve(ev.data["root"]), "split": split}
+        ev.split = split
+    if ev.min_visib_fract is not None and (isinstance(ev.min_visib_fract, bool) or
+                                           not 0.0 <= float(ev.min_visib_fract) <= 1.0):
+        raise ConfigError(f"{where}: 'evaluate.min_visib_fract' must be in [0, 1], got {ev.min_visib_fract!r}")
+    if not isinstance(ev.image_lists, dict):
+        raise ConfigError(f"{where}: 'evaluate.image_lists' must map object ids to files, got {ev.image_lists!r}")
+    lists = {}
+    for k, v in ev.image_lists.items():
+        if isinstance(k, bool) or not str(k).isdigit() or not isinstance(v, str):
+            raise ConfigError(f"{where}: 'evaluate.image_lists.{k}' must map an object id to a file, got {v!r}")
+        lists[int(k)] = resolve(v)
+    ev.image_lists = lists
+
+
+def min_visib(ev: "EvaluateConfig") -> float:
+    """The visibility filter in force: ``min_visib_fract``, or 0.1 on a configured real set (``data``), as the
+    BOP evaluation does, and 0 on the generated test split."""
+    if ev.min_visib_fract is not None:
+        return float(ev.min_visib_fract)
+    return 0.1 if ev.data is not None else 0.0
 
 
 def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
@@ -117,7 +164,9 @@ def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
     pv = from_dict(PVNetTrainConfig, cfg.pvnet, where, prefix="pvnet.")
     inn = from_dict(InnovTrainConfig, cfg.innov, where, prefix="innov.")
     ev = from_dict(EvaluateConfig, cfg.evaluate, where, prefix="evaluate.")
+    _check_evaluate_data(ev, cfg.base_dir, where)
     for name, c in (("pvnet", pv), ("innov", inn)):
+        c.train_sources = parse_train_sources(c.train_sources, cfg.base_dir, where, f"{name}.train_sources")
         if c.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"{where}: '{name}.lr_schedule' must be one of {', '.join(LR_SCHEDULES)}, "
                               f"got {c.lr_schedule!r}")
@@ -128,6 +177,11 @@ def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
                 len(c.zoom.fill_jitter) != 2 or not 0 < c.zoom.fill_jitter[0] <= c.zoom.fill_jitter[1]:
             raise ConfigError(f"{where}: '{name}.zoom' needs prob in [0, 1], fill in (0, 1], shift >= 0 and "
                               f"fill_jitter [min, max] with 0 < min <= max")
+        if c.loss_norm not in LOSS_NORMS:
+            raise ConfigError(f"{where}: '{name}.loss_norm' must be one of {', '.join(LOSS_NORMS)}, "
+                              f"got {c.loss_norm!r}")
+        if not c.loss_beta >= 0:
+            raise ConfigError(f"{where}: '{name}.loss_beta' must be >= 0, got {c.loss_beta!r}")
         if c.lr_min <= 0 or c.lr_min > c.lr or c.warmup_steps < 0:
             raise ConfigError(f"{where}: '{name}.lr_min' must be in (0, lr] and '{name}.warmup_steps' >= 0")
         if c.height % 8 or c.width % 8 or c.height <= 0 or c.width <= 0:

@@ -145,6 +145,10 @@ class PoseDataset(Dataset):
         zoom: an :class:`innovcnn.config.ZoomConfig`; with ``prob`` > 0 (and augmentation on) that fraction
             of samples is a zoomed crop around the instance's visible box (the evaluation's second pass),
             decided and drawn from ``np.random.default_rng([seed, epoch, index, 1])``.
+        keypoints: (K, 3) mm 3D keypoints to serve instead of ``keypoints.json``'s (which may then be absent):
+            for a dataset trained or scored with another dataset's keypoints. Where the dataset's own
+            ``keypoints.json`` differs from them, ``scene_kpts.json`` is ignored and every 2D keypoint is
+            projected.
 
     A sample (dict of tensors):
 
@@ -167,8 +171,9 @@ class PoseDataset(Dataset):
                  out_hw: tuple[int, int] = (120, 160), augment: AugmentConfig | None = None,
                  num_keypoints: int | None = None, seed: int = 0, min_visib_fract: float = 0.0,
                  return_raw: bool = False, reduced_decode: bool = True, check_files: bool = True,
-                 with_vertex: bool = True, zoom=None):
+                 with_vertex: bool = True, zoom=None, keypoints: np.ndarray | None = None):
         self.root = str(root)
+        self._keypoints = None if keypoints is None else np.asarray(keypoints, np.float64)
         self.splits = (splits,) if isinstance(splits, str) else tuple(splits)
         self.obj_id = int(obj_id)
         self.out_hw = (int(out_hw[0]), int(out_hw[1]))
@@ -198,6 +203,7 @@ class PoseDataset(Dataset):
         present = sorted(p.name for p in root.iterdir() if p.is_dir())
         rgb, msk, Rs, ts, Ks, kps, where = [], [], [], [], [], [], []
         ids_seen: set[int] = set()
+        images: set = set()   # every (split index, scene_id, im_id) of the splits, whatever it shows
         n_low = 0
         for si, split in enumerate(self.splits):
             split_dir = root / split
@@ -205,6 +211,7 @@ class PoseDataset(Dataset):
                 raise DatasetError(f"{root}: no split '{split}' (folders there: {present})")
             try:
                 for rec in iter_split(split_dir):
+                    images.add((si, rec.scene_id, rec.im_id))
                     for inst in rec.instances:
                         ids_seen.add(inst.obj_id)
                         if inst.obj_id != self.obj_id:
@@ -235,16 +242,24 @@ class PoseDataset(Dataset):
                                f"(objects there: {sorted(ids_seen)})")
 
         kp_file = root / "keypoints.json"
-        if not kp_file.is_file():
-            raise DatasetError(f"{kp_file}: file not found (write it with `datagen keypoints`)")
-        try:
-            kpts_all = load_keypoints(kp_file)
-        except (BopError, KeyError, ValueError, TypeError) as exc:
-            raise DatasetError(f"{kp_file}: malformed ({exc})") from None
-        if self.obj_id not in kpts_all:
-            raise DatasetError(f"{kp_file}: no keypoints for object {self.obj_id} "
-                               f"(objects there: {sorted(kpts_all)})")
-        self.kpts_3d = kpts_all[self.obj_id].astype(np.float64)
+        own = None
+        if kp_file.is_file() or self._keypoints is None:
+            if not kp_file.is_file():
+                raise DatasetError(f"{kp_file}: file not found (write it with `datagen keypoints`)")
+            try:
+                kpts_all = load_keypoints(kp_file)
+            except (BopError, KeyError, ValueError, TypeError) as exc:
+                raise DatasetError(f"{kp_file}: malformed ({exc})") from None
+            if self._keypoints is None and self.obj_id not in kpts_all:
+                raise DatasetError(f"{kp_file}: no keypoints for object {self.obj_id} "
+                                   f"(objects there: {sorted(kpts_all)})")
+            own = kpts_all.get(self.obj_id)
+        if self._keypoints is None:
+            self.kpts_3d = np.asarray(own, np.float64)
+        else:
+            self.kpts_3d = self._keypoints
+            if own is None or np.shape(own) != self.kpts_3d.shape or not np.array_equal(own, self.kpts_3d):
+                kps = [None] * len(kps)        # scene_kpts.json holds other keypoints: project these
         self.num_keypoints = int(self.kpts_3d.shape[0])
         if num_keypoints is not None and int(num_keypoints) != self.num_keypoints:
             raise DatasetError(f"{kp_file}: object {self.obj_id} has {self.num_keypoints} keypoints, "
@@ -272,6 +287,7 @@ class PoseDataset(Dataset):
         self._K = np.stack(Ks).astype(np.float64)
         self._kpts = np.stack(kps).astype(np.float64)
         self._where = np.array(where, np.int64)
+        self.images = frozenset(images)
 
     # ------------------------------------------------------------------------------------------ access
 

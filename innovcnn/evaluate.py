@@ -25,9 +25,9 @@ import torch
 from datagen import bop
 
 from . import metrics as M
-from .config import EvaluateConfig
+from .config import EvaluateConfig, min_visib
 from .augment import transform_points, warp_image, zoom_affine
-from .data import PoseDataset, normalize_image, read_image
+from .data import DatasetError, PoseDataset, normalize_image, read_image
 from .precision import resolve_precision
 from .fields import normalize_field, vector_field_torch
 from .pnp import PnPError, solve_pnp
@@ -57,24 +57,38 @@ class ObjectModel:
     info: dict = field(default_factory=dict)
 
 
-def load_object_model(root: str | Path, obj_id: int, max_points: int = 3000) -> ObjectModel:
-    """Read ``models/obj_XXXXXX.ply``, ``models_info.json`` and ``keypoints.json`` of a dataset."""
+def load_object_model(root: str | Path, obj_id: int, max_points: int = 3000,
+                      kpts_3d: np.ndarray | None = None) -> ObjectModel:
+    """The object as scored: the model of ``models_eval/`` (BOP's resampled evaluation models) or else
+    ``models/`` (``obj_XXXXXX.ply`` and ``models_info.json``), and ``kpts_3d`` (K, 3) mm, or else the
+    dataset's ``keypoints.json``."""
     from datagen.mesh import load_mesh
+    from .sources import models_dir
     root = Path(root)
-    info_all = bop.load_models_info(root / "models" / "models_info.json")
+    mdir = models_dir(root, ("models_eval", "models"))
+    if mdir is None:
+        raise EvaluationError(f"{root}: not a BOP dataset (no models_eval/ or models/ with models_info.json)")
+    info_all = bop.load_models_info(mdir / "models_info.json")
     if obj_id not in info_all:
-        raise EvaluationError(f"{root / 'models' / 'models_info.json'}: no object {obj_id} "
-                              f"(objects: {sorted(info_all)})")
+        raise EvaluationError(f"{mdir / 'models_info.json'}: no object {obj_id} (objects: {sorted(info_all)})")
     info = info_all[obj_id]
-    mesh = load_mesh(root / "models" / f"obj_{obj_id:06d}.ply", units="mm")
+    ply = mdir / f"obj_{obj_id:06d}.ply"
+    if not ply.is_file():
+        raise EvaluationError(f"{ply}: model file not found")
+    mesh = load_mesh(ply, units="mm")
     pts = mesh.vertices
     if len(pts) > max_points:                       # evenly spaced subset, deterministic
         pts = pts[np.linspace(0, len(pts) - 1, max_points).round().astype(int)]
-    kp = bop.load_keypoints(root / "keypoints.json")
-    if obj_id not in kp:
-        raise EvaluationError(f"{root / 'keypoints.json'}: no keypoints for object {obj_id}")
-    return ObjectModel(obj_id=obj_id, pts=pts, kpts_3d=kp[obj_id], diameter=float(info["diameter"]),
-                       symmetric=M.is_symmetric(info), info=info)
+    if kpts_3d is None:
+        kp_file = root / "keypoints.json"
+        if not kp_file.is_file():
+            raise EvaluationError(f"{kp_file}: file not found (and the checkpoint holds no keypoints)")
+        kp = bop.load_keypoints(kp_file)
+        if obj_id not in kp:
+            raise EvaluationError(f"{kp_file}: no keypoints for object {obj_id}")
+        kpts_3d = kp[obj_id]
+    return ObjectModel(obj_id=obj_id, pts=pts, kpts_3d=np.asarray(kpts_3d, np.float64),
+                       diameter=float(info["diameter"]), symmetric=M.is_symmetric(info), info=info)
 
 
 def pose_from_field(mask: torch.Tensor, X: torch.Tensor, kpts_3d: np.ndarray, K_list: list, ev: EvaluateConfig,
@@ -125,23 +139,60 @@ def _sd(X: torch.Tensor, mask: torch.Tensor, kpts_gt: torch.Tensor) -> np.ndarra
                        for b in range(X.shape[0])])
 
 
-def target_indices(ds: PoseDataset, obj_id: int, targets_file: str | None) -> list[int]:
-    """Sample indices to score: all, or those a BOP ``test_targets_bop19.json`` lists for ``obj_id``
-    (entries {"scene_id", "im_id", "obj_id", "inst_count"})."""
-    if not targets_file:
-        return list(range(len(ds)))
-    import json
-    path = Path(targets_file)
+def read_image_list(path: str | Path) -> set[int]:
+    """Image ids of a LINEMOD-style split file: one per line, a number or a file name whose stem is one
+    (``000123``, ``123``, ``rgb/000123.png``, ``JPEGImages/000123.jpg``); blank lines and ``#`` comments skipped."""
+    path = Path(path)
     try:
-        entries = json.loads(path.read_text())
-        keep = {(int(e["scene_id"]), int(e["im_id"])) for e in entries if int(e["obj_id"]) == obj_id}
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise EvaluationError(f"{path}: not a readable BOP test targets file ({exc})") from None
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise EvaluationError(f"{path}: cannot read the image list ({exc.strerror or exc})") from None
+    ids = set()
+    for n, line in enumerate(lines, 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        stem = Path(line.replace("\\", "/")).stem
+        if not stem.isdigit():
+            raise EvaluationError(f"{path}:{n}: {line!r} is not an image id")
+        ids.add(int(stem))
+    return ids
+
+
+def target_indices(ds: PoseDataset, obj_id: int, targets_file: str | None, image_list: str | None = None
+                   ) -> list[int]:
+    """Sample indices to score: all, or those in the images that a BOP ``test_targets_bop19.json`` lists for
+    ``obj_id`` (entries {"scene_id", "im_id", "obj_id", "inst_count"}), and of those the images whose id
+    ``image_list`` holds (:func:`read_image_list`). A listed image that the split does not have is an error."""
+    import json
+    have = {(scene, im) for _, scene, im in ds.images}
+    keep = None
+    if targets_file:
+        path = Path(targets_file)
+        try:
+            entries = json.loads(path.read_text())
+            keep = {(int(e["scene_id"]), int(e["im_id"])) for e in entries if int(e["obj_id"]) == obj_id}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise EvaluationError(f"{path}: not a readable BOP test targets file ({exc})") from None
+        missing = sorted(keep - have)
+        if missing:
+            raise EvaluationError(f"{path}: names image {missing[0][1]} of scene {missing[0][0]}, which the split "
+                                  f"'{ds.splits[0]}' of {ds.root} does not have ({len(missing)} such)")
+    ids = None
+    if image_list:
+        ids = read_image_list(image_list)
+        missing = sorted(ids - {im for _, im in have})
+        if missing:
+            raise EvaluationError(f"{image_list}: names image {missing[0]}, which the split '{ds.splits[0]}' of "
+                                  f"{ds.root} does not have ({len(missing)} such)")
     out = []
     for i in range(len(ds)):
         w = ds.info(i)
-        if (w["scene_id"], w["im_id"]) in keep:
-            out.append(i)
+        if keep is not None and (w["scene_id"], w["im_id"]) not in keep:
+            continue
+        if ids is not None and w["im_id"] not in ids:
+            continue
+        out.append(i)
     return out
 
 
@@ -199,6 +250,7 @@ class LoadedModels:
     device: torch.device
     precision: object
     innov: torch.nn.Module | None = None
+    kpts_3d: np.ndarray | None = None     # (K, 3) mm, the keypoints the PVNet was trained on (newer checkpoints)
 
 
 def load_models(pvnet_ckpt, ev: EvaluateConfig, innov_ckpt=None, device: str | None = None) -> LoadedModels:
@@ -217,8 +269,10 @@ def load_models(pvnet_ckpt, ev: EvaluateConfig, innov_ckpt=None, device: str | N
         if int(iobj["meta"]["num_keypoints"]) != K:
             raise EvaluationError(f"{innov_ckpt}: {iobj['meta']['num_keypoints']} keypoints, the PVNet {K}")
         innov = prec.prepare(model_from_checkpoint(iobj, dev))
+    kp = pobj["meta"].get("kpts_3d")
     return LoadedModels(pvnet=pvnet, out_hw=(int(tcfg["height"]), int(tcfg["width"])), zoom_fill=fill,
-                        num_keypoints=K, device=dev, precision=prec, innov=innov)
+                        num_keypoints=K, device=dev, precision=prec, innov=innov,
+                        kpts_3d=None if kp is None else np.asarray(kp, np.float64))
 
 
 def pvnet_outputs(models: LoadedModels, img: torch.Tensor) -> dict:
@@ -256,10 +310,13 @@ def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: E
     results must not change with it, since inference never reads the true mask.
     Returns {"obj_id", "images", "pvnet": [per-image], "innov": [per-image] or None, "curve": {...}}."""
     models = load_models(pvnet_ckpt, ev, innov_ckpt, device)
-    obj = load_object_model(root, obj_id)
-    ds = PoseDataset(root, splits=(ev.split,), obj_id=obj_id, out_hw=models.out_hw, augment=None,
-                     num_keypoints=models.num_keypoints)
-    order = target_indices(ds, obj_id, ev.test_targets)
+    obj = load_object_model(root, obj_id, kpts_3d=models.kpts_3d)
+    try:
+        ds = PoseDataset(root, splits=(ev.split,), obj_id=obj_id, out_hw=models.out_hw, augment=None,
+                         num_keypoints=models.num_keypoints, min_visib_fract=min_visib(ev), keypoints=obj.kpts_3d)
+    except DatasetError as exc:
+        raise EvaluationError(str(exc)) from None
+    order = target_indices(ds, obj_id, ev.test_targets, ev.image_lists.get(obj_id))
     if ev.max_images:
         order = order[:ev.max_images]
     if not order:

@@ -66,6 +66,7 @@ def train_stage(cfg: PipelineConfig, kind: str, data: Path, runs: Path, resume: 
             raise TrainError(f"{run_dir(pvnet_runs, 'pvnet', oid)}: PVNet for object {oid} is not trained yet "
                              f"(run `innovcnn train ... --model pvnet` first)")
         summary = train(kind, data, runs, oid, tc, pipeline_dict=to_dict(cfg),
+                        fps=(cfg.keypoints.num_fps, cfg.keypoints.include_center),
                         resume=resume and (rdir / "checkpoint.pt").exists(), device=device,
                         pvnet_ckpt=pvnet_ckpt, progress=progress)
         if summary.get("rank", 0) == 0:   # after train()'s closing barrier: no rank can still fail
@@ -74,7 +75,7 @@ def train_stage(cfg: PipelineConfig, kind: str, data: Path, runs: Path, resume: 
     return out
 
 
-RUN_FILES = ("checkpoint.pt", "checkpoint.pt.tmp", "metrics.jsonl", "config.yaml", "done.json")
+RUN_FILES = ("checkpoint.pt", "checkpoint.pt.tmp", "metrics.jsonl", "config.yaml", "done.json", "keypoints.json")
 
 
 def clear_run(rdir: Path) -> None:
@@ -110,9 +111,15 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
     data folder's name."""
     from .evaluate import evaluate_object
     from .report import write_report
+    from .config import min_visib
     pv, inn, ev = load_sections(cfg, where)
     if ev.test_targets:
         ev.test_targets = str(resolve_path(cfg, ev.test_targets))
+    train_data = data
+    if ev.data is not None:                    # a real test set, not the generated one
+        data = Path(ev.data["root"])
+        if not data.is_dir():
+            raise TrainError(f"{where}: evaluate.data.root {data}: dataset folder not found")
     report_dir = Path(report_dir) if report_dir else runs / "report"
     results = []
     ids = object_ids(cfg, ev.objects)
@@ -141,8 +148,13 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
         results.append(evaluate_object(data, oid, pp, ev, innov_ckpt=ip, device=device,
                                        overlay_dir=report_dir / "overlays", progress=progress))
     names = {o.id: o.name or str(o.id) for o in cfg.objects}
+    scored = {"root": str(data), "split": ev.split, "generated": ev.data is None,
+              "test_targets": ev.test_targets, "min_visib_fract": min_visib(ev),
+              "image_lists": {str(k): v for k, v in ev.image_lists.items()},
+              "instances": {str(r["obj_id"]): r["images"] for r in results}}
     settings = {"evaluate": to_dict(ev), "pvnet_train": to_dict(pv), "innov_train": to_dict(inn),
-                "data": str(data), "seconds": round(time.perf_counter() - t0, 1), **(extra_settings or {})}
+                "data": str(data), "train_data": str(train_data), "scored": scored,
+                "seconds": round(time.perf_counter() - t0, 1), **(extra_settings or {})}
     rep = write_report(results, report_dir, settings, names)
     if bop_results is not None:
         from .bop_results import result_name, rows_from_evaluation, write_bop19_csv

@@ -89,7 +89,7 @@ class Predictor:
             self.models[oid] = load_models(pv, self.ev, inn if refine and inn.is_file() else None, device)
             if refine and not inn.is_file():
                 log.warning("object %d: no Innovation CNN checkpoint (%s): PVNet's pose only", oid, inn)
-            self.objects[oid] = load_object_model(data_root, oid)
+            self.objects[oid] = load_object_model(data_root, oid, kpts_3d=self.models[oid].kpts_3d)
 
     @torch.no_grad()
     def __call__(self, image: np.ndarray, K: np.ndarray, objects=None, first_pass: np.ndarray | None = None,

@@ -225,7 +225,17 @@ def write_report(results: list, out_dir: str | Path, settings: dict, names: dict
                                     for k in ("pvnet", "innov")} for r in results}
     (out_dir / "results.json").write_text(json.dumps(_plain({"settings": settings, "objects": summaries,
                                                              "per_image": per_image}), indent=1))
-    md = ["# Evaluation report", "", markdown_tables(summaries, names)]
+    md = ["# Evaluation report", ""]
+    sc = settings.get("scored")
+    if sc:
+        what = [f"split `{sc['split']}` of `{sc['root']}`" + (" (generated)" if sc.get("generated") else ""),
+                f"instances with visib_fract >= {sc['min_visib_fract']:g}"]
+        if sc.get("test_targets"):
+            what.append(f"images of `{sc['test_targets']}`")
+        for oid, f in (sc.get("image_lists") or {}).items():
+            what.append(f"object {oid}: images of `{f}`")
+        md += ["Scored: " + "; ".join(what) + ".", ""]
+    md += [markdown_tables(summaries, names)]
     if plot_curves(summaries, out_dir / "curves.png", names):
         md += ["![ADD(-S) and SD against rho](curves.png)", ""]
     md += ["## Settings", "", "```", json.dumps(_plain(settings), indent=1), "```", ""]

@@ -31,7 +31,8 @@ from tqdm import tqdm
 from datagen.config import to_dict
 
 from .config import EvaluateConfig, InnovTrainConfig, PVNetTrainConfig, learning_rate
-from .data import PoseDataset
+from .data import DatasetError, PoseDataset
+from .sources import training_sources
 from .fields import normalize_field, vector_field_torch
 from .losses import innovation_loss, pvnet_loss
 from .nets.innovation import InnovationCNN
@@ -198,7 +199,8 @@ def innov_step(net, optimizer, img, X0, Xgt, mask, tc: InnovTrainConfig, scaler=
             with prec.autocast():
                 out = net(prec.input(img), prec.input(X))
         loss, parts = innovation_loss(out["innov"].float(), None if out["state_rec"] is None else
-                                      out["state_rec"].float(), X, Xgt, mask, gamma=tc.gamma)
+                                      out["state_rec"].float(), X, Xgt, mask, gamma=tc.gamma,
+                                      beta=tc.loss_beta, norm=tc.loss_norm)
         if tc.backprop == "each":
             optimizer.zero_grad(set_to_none=True)
             backward_step(loss, optimizer, scaler)
@@ -249,11 +251,15 @@ def _barrier(world: int) -> None:
         torch.distributed.barrier()
 
 
-def _epoch_batches(n: int, batch: int, seed: int, epoch: int, rank: int, world: int) -> list[np.ndarray]:
+def _epoch_batches(n: int, batch: int, seed: int, epoch: int, rank: int, world: int,
+                   p: np.ndarray | None = None) -> list[np.ndarray]:
     """The batches of an epoch: a permutation from (seed, epoch), this rank's share, full batches only
     (a dataset smaller than a batch gives one short batch). Under DDP the permutation is padded by wrapping
-    round (as ``DistributedSampler`` does) so that every rank gets as many samples, hence as many batches."""
-    perm = np.random.default_rng([seed, epoch, 7]).permutation(n)
+    round (as ``DistributedSampler`` does) so that every rank gets as many samples, hence as many batches.
+    With per-sample probabilities ``p`` (n,), n draws with replacement from (seed, epoch) replace the
+    permutation (weighted sources)."""
+    rng = np.random.default_rng([seed, epoch, 7])
+    perm = rng.permutation(n) if p is None else rng.choice(n, size=n, replace=True, p=p)
     if world > 1 and n:
         perm = np.resize(perm, -(-n // world) * world)
     perm = perm[rank::world]
@@ -358,7 +364,7 @@ def validate(kind: str, model, pvnet, data_root, obj_id: int, tc, dev: torch.dev
             with prec.autocast():
                 out = net(prec.input(b["img"]))
             out = {k: v.float() for k, v in out.items()}
-            losses.append(float(pvnet_loss(out, b["mask"], b["vertex"])[0]))
+            losses.append(float(pvnet_loss(out, b["mask"], b["vertex"], tc.loss_beta, tc.loss_norm)[0]))
             pred = out["seg"].argmax(1) > 0
             gt = b["mask"] > 0
             inter += int((pred & gt).sum())
@@ -371,7 +377,8 @@ def validate(kind: str, model, pvnet, data_root, obj_id: int, tc, dev: torch.dev
                 out = net(prec.input(b["img"]), prec.input(X0))
             out = {k: (None if v is None else v.float()) for k, v in out.items()}
             losses.append(float(innovation_loss(out["innov"], out["state_rec"], X0, b["vertex"], b["mask"],
-                                                gamma=tc.gamma)[0]))
+                                                gamma=tc.gamma, beta=tc.loss_beta,
+                                                norm=tc.loss_norm)[0]))
     res = {"loss": float(np.mean(losses)), "images": int(len(idx))}
     if kind == "pvnet":
         res["mask_iou"] = inter / union if union else 0.0
@@ -396,11 +403,13 @@ def validate(kind: str, model, pvnet, data_root, obj_id: int, tc, dev: torch.dev
 
 def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pipeline_dict: dict | None = None,
           resume: bool = False, device: str | None = None, pvnet_ckpt: str | Path | None = None,
-          progress: bool = True) -> dict:
+          progress: bool = True, fps: tuple[int, bool] = (8, True)) -> dict:
     """Train one model (``kind`` 'pvnet' or 'innov') for object ``obj_id``. Returns a summary dict.
 
     ``tc`` is a :class:`PVNetTrainConfig` or :class:`InnovTrainConfig`; ``pvnet_ckpt`` is the frozen PVNet
-    for ``init: pvnet``. The run folder is :func:`run_dir` (out, kind, obj_id)."""
+    for ``init: pvnet``. The run folder is :func:`run_dir` (out, kind, obj_id). With ``tc.train_sources`` the
+    samples come from those splits (:mod:`innovcnn.sources`); ``fps`` (num_fps, include_center) makes the
+    keypoints when none of them has any."""
     if kind not in ("pvnet", "innov"):
         raise TrainError(f"unknown model kind {kind!r} (pvnet or innov)")
     rank, world, dev = _distributed(resolve_device(device or tc.device))
@@ -410,8 +419,15 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
         raise TrainError(f"{ckpt_path}: a run exists; pass --resume to continue it or choose another --out")
     torch.manual_seed(tc.seed)
     aug = tc.augment if tc.augment.enable else None
-    ds = PoseDataset(data_root, splits=tc.splits, obj_id=obj_id, out_hw=(tc.height, tc.width), augment=aug,
-                     seed=tc.seed, with_vertex=False, zoom=tc.zoom)
+    sources_note = None
+    if tc.train_sources:
+        try:
+            ds, sources_note = training_sources(data_root, obj_id, tc, rdir, fps, write=rank == 0)
+        except DatasetError as exc:
+            raise TrainError(str(exc)) from None
+    else:
+        ds = PoseDataset(data_root, splits=tc.splits, obj_id=obj_id, out_hw=(tc.height, tc.width), augment=aug,
+                         seed=tc.seed, with_vertex=False, zoom=tc.zoom)
     if len(ds) == 0:
         raise TrainError(f"{data_root}: no samples of object {obj_id} in {tc.splits}")
     K = ds.num_keypoints
@@ -430,7 +446,8 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     optimizer = torch.optim.Adam(net.parameters(), lr=tc.lr)
     epoch0, step, batch0 = 0, 0, 0
     meta_base = {"kind": kind, "obj_id": int(obj_id), "num_keypoints": int(K), "train_config": to_dict(tc),
-                 "pipeline": pipeline_dict or {}, "data_root": str(data_root)}
+                 "pipeline": pipeline_dict or {}, "data_root": str(data_root),
+                 "kpts_3d": np.asarray(ds.kpts_3d, np.float64).tolist()}
     if resume and ckpt_path.exists():
         try:
             obj = load_checkpoint(ckpt_path, kind)
@@ -473,7 +490,9 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
         rdir.mkdir(parents=True, exist_ok=True)
         (rdir / "config.yaml").write_text(yaml.safe_dump({"kind": kind, "obj_id": obj_id, "train": to_dict(tc),
                                                           "data": str(data_root),
-                                                          "data_digest": data_digest(data_root)}, sort_keys=True))
+                                                          "data_digest": data_digest(data_root),
+                                                          **({"sources": sources_note} if sources_note else {})},
+                                                         sort_keys=True))
     metrics = open(rdir / "metrics.jsonl", "a") if rank == 0 else None
     t_start = time.perf_counter()
     val_s = 0.0                        # time spent validating, left out of the training time
@@ -488,7 +507,8 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     try:
         for epoch in range(epoch0, tc.epochs):
             ds.set_epoch(epoch)
-            batches = _epoch_batches(len(ds), tc.batch_size, tc.seed, epoch, rank, world)
+            batches = _epoch_batches(len(ds), tc.batch_size, tc.seed, epoch, rank, world,
+                                     getattr(ds, "probabilities", None))
             spe = max(len(batches), 1) * (tc.T if kind == "innov" and tc.backprop == "each" else 1)
             start_b = batch0 if epoch == epoch0 else 0
             model.train()
@@ -501,7 +521,8 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                 if kind == "pvnet":
                     with prec.autocast():
                         out_ = model(prec.input(b["img"]))
-                    loss, parts = pvnet_loss({k: v.float() for k, v in out_.items()}, b["mask"], b["vertex"])
+                    loss, parts = pvnet_loss({k: v.float() for k, v in out_.items()}, b["mask"], b["vertex"],
+                                             tc.loss_beta, tc.loss_norm)
                     optimizer.zero_grad(set_to_none=True)
                     backward_step(loss, optimizer, scaler)
                     rec = {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in parts.items()}}

@@ -70,7 +70,7 @@ def write_tiny_bop(root, n_images: int = 8, size: tuple[int, int] = (480, 640), 
                    split: str = "train_render", seed: int = 0, num_kpts: int = 9, *, rgb_ext: str = "jpg",
                    with_scene_kpts: bool = True, jpeg_quality: int = 95, scene_id: int = 0,
                    K: np.ndarray | None = None, distance_mm: tuple[float, float] = (600.0, 900.0),
-                   mask_png_params: tuple = (cv2.IMWRITE_PNG_COMPRESSION, 3)) -> Path:
+                   mask_png_params: tuple = (cv2.IMWRITE_PNG_COMPRESSION, 3), instances: tuple | None = None) -> Path:
     """Write a small BOP dataset with ``n_images`` images into ``root`` (one scene of ``split``).
 
     Every image shows every object of ``obj_ids`` once (drawn far to near, so nearer ones occlude).
@@ -88,6 +88,8 @@ def write_tiny_bop(root, n_images: int = 8, size: tuple[int, int] = (480, 640), 
         mask_png_params: ``cv2.imwrite`` flags of the mask PNGs. The default, an explicit zlib level, gives
             zlib's default strategy (as PIL and bop_toolkit write); ``()`` is OpenCV's own default, the RLE
             strategy, whose files decode about 2x slower.
+        instances: the object ids shown in every image, in scene_gt order; an id may repeat (two instances
+            of one object). Default: each of ``obj_ids`` once.
     Returns:
         ``Path(root)``.
     """
@@ -126,7 +128,7 @@ def write_tiny_bop(root, n_images: int = 8, size: tuple[int, int] = (480, 640), 
         noise = rng.normal(0, 12, size=(-(-H // 4), -(-W // 4), 3)).astype(np.float32)
         img = bg + cv2.resize(noise, (W, H), interpolation=cv2.INTER_LINEAR)
         poses = []
-        for oid in objects:
+        for oid in (objects if instances is None else instances):
             R = _random_rotation(rng)
             z = rng.uniform(*distance_mm)
             u, v = rng.uniform(0.3, 0.7) * W, rng.uniform(0.3, 0.7) * H
@@ -179,3 +181,44 @@ def _write_box_ply(path: Path, half: np.ndarray) -> None:
     lines += [f"{p[0]:.6f} {p[1]:.6f} {p[2]:.6f}" for p in v]
     lines += [f"3 {a} {b} {c}" for a, b, c in tris]
     path.write_text("\n".join(lines) + "\n")
+
+
+REAL_K2 = np.array([[600.0, 0.0, 318.0], [0.0, 601.5, 245.0], [0.0, 0.0, 1.0]])
+
+
+def write_downloaded_bop(root, seed: int = 0, n_images: int = 4, size: tuple[int, int] = (480, 640)) -> dict:
+    """A small dataset laid out exactly as a downloaded BOP dataset (``lm``, ``lmo``): splits ``train`` (scene 0)
+    and ``test`` (scenes 0 and 1, whose cameras differ), PNG rgb, the models only in ``models_eval/``, no
+    ``keypoints.json``, no ``scene_kpts.json``, a ``test_targets_bop19.json``. Every image shows object 1 twice
+    and object 2 once (the objects of :func:`write_tiny_bop` with the same ``seed``); in test scene 0, image 1,
+    instance 0 is cut to a visible fraction of 0.05 (its ``mask_visib`` and ``scene_gt_info.json`` agree).
+
+    Returns {"root", "targets": [(scene_id, im_id, obj_id)] listed in the targets file, "low": (scene_id,
+    im_id, inst) the 0.05 instance}."""
+    from datagen.bop import load_json
+    root = Path(root)
+    common = dict(size=size, obj_ids=(1, 2), seed=seed, rgb_ext="png", with_scene_kpts=False, instances=(1, 2, 1))
+    write_tiny_bop(root, n_images=n_images, split="train", scene_id=0, **common)
+    write_tiny_bop(root, n_images=n_images, split="test", scene_id=0, **common)
+    write_tiny_bop(root, n_images=n_images, split="test", scene_id=1, K=REAL_K2, **common)
+    (root / "keypoints.json").unlink()
+    (root / "models").rename(root / "models_eval")
+    # one instance barely visible: keep its first 5% of visible pixels (row-major)
+    scene, im, inst = 0, 1, 0
+    sdir = scene_dir(root, "test", scene)
+    mpath = mask_visib_path(sdir, im, inst)
+    m = cv2.imread(str(mpath), cv2.IMREAD_GRAYSCALE) > 0
+    info = load_json(sdir / "scene_gt_info.json")
+    n_all = info[str(im)][inst]["px_count_all"]
+    keep = int(round(0.05 * n_all))
+    ys, xs = np.nonzero(m)
+    cut = np.zeros_like(m)
+    cut[ys[:keep], xs[:keep]] = True
+    cv2.imwrite(str(mpath), cut.astype(np.uint8) * 255, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    info[str(im)][inst].update({"px_count_visib": keep, "visib_fract": keep / n_all, "bbox_visib": _bbox(cut)})
+    write_json_atomic(sdir / "scene_gt_info.json", info)
+    targets = [(0, 0, 1), (0, 1, 1), (0, 2, 1), (1, 1, 1), (1, 3, 1), (0, 0, 2), (1, 2, 2)]
+    write_json_atomic(root / "test_targets_bop19.json",
+                      [{"im_id": i, "inst_count": 2 if o == 1 else 1, "obj_id": o, "scene_id": s}
+                       for s, i, o in targets])
+    return {"root": root, "targets": targets, "low": (scene, im, inst)}
