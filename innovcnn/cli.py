@@ -41,6 +41,20 @@ def cmd_evaluate(args) -> int:
     from .pipeline import evaluate_stage, runs_root
     cfg = _load(args)
     runs = runs_root(cfg, args.runs)
+    over = {}
+    if args.test_data:
+        over["data"] = {"root": str(Path(args.test_data).resolve()),
+                        "split": args.split or (cfg.evaluate or {}).get("split", "test")}
+    elif args.split:
+        over["split"] = args.split
+    if args.targets:
+        over["test_targets"] = str(Path(args.targets).resolve())
+    if args.objects:
+        over["objects"] = list(args.objects)
+    if args.min_visib_fract is not None:
+        over["min_visib_fract"] = args.min_visib_fract
+    if over:
+        cfg.evaluate = {**(cfg.evaluate or {}), **over}
     rep = evaluate_stage(cfg, Path(cfg.output), runs, report_dir=args.out, pvnet=args.pvnet, innov=args.innov,
                          device=args.device, where=args.pipeline, with_innov=not args.no_innov,
                          progress=not args.quiet, bop_results=args.bop_results, bop_dataset=args.bop_dataset)
@@ -140,6 +154,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--pvnet", default=None, help="PVNet checkpoint file (one object) or runs folder")
     e.add_argument("--innov", default=None, help="Innovation CNN checkpoint file (one object) or runs folder")
     e.add_argument("--no-innov", action="store_true", help="evaluate PVNet alone")
+    e.add_argument("--test-data", default=None, metavar="ROOT",
+                   help="a BOP dataset to score instead of the generated test split (sets evaluate.data)")
+    e.add_argument("--split", default=None, help="the split scored (default: evaluate.split, test)")
+    e.add_argument("--targets", default=None, metavar="FILE", help="a BOP targets file (test_targets_bop19.json)")
+    e.add_argument("--objects", type=int, nargs="+", default=None, help="object ids scored (evaluate.objects)")
+    e.add_argument("--min-visib-fract", type=float, default=None,
+                   help="score instances at least this visible (default 0.1 on --test-data, else 0)")
     e.add_argument("--out", default=None, help="report folder (default: RUNS/report)")
     e.add_argument("--device", choices=["cpu", "cuda"], default=None)
     e.add_argument("--bop-results", default=None, metavar="DIR",

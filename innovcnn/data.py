@@ -149,6 +149,7 @@ class PoseDataset(Dataset):
             for a dataset trained or scored with another dataset's keypoints. Where the dataset's own
             ``keypoints.json`` differs from them, ``scene_kpts.json`` is ignored and every 2D keypoint is
             projected.
+        image_ids: serve only the images with these ids (any scene), e.g. a LINEMOD ``train.txt`` split.
 
     A sample (dict of tensors):
 
@@ -171,8 +172,10 @@ class PoseDataset(Dataset):
                  out_hw: tuple[int, int] = (120, 160), augment: AugmentConfig | None = None,
                  num_keypoints: int | None = None, seed: int = 0, min_visib_fract: float = 0.0,
                  return_raw: bool = False, reduced_decode: bool = True, check_files: bool = True,
-                 with_vertex: bool = True, zoom=None, keypoints: np.ndarray | None = None):
+                 with_vertex: bool = True, zoom=None, keypoints: np.ndarray | None = None,
+                 image_ids=None):
         self.root = str(root)
+        self._image_ids = None if image_ids is None else frozenset(int(i) for i in image_ids)
         self._keypoints = None if keypoints is None else np.asarray(keypoints, np.float64)
         self.splits = (splits,) if isinstance(splits, str) else tuple(splits)
         self.obj_id = int(obj_id)
@@ -212,6 +215,8 @@ class PoseDataset(Dataset):
             try:
                 for rec in iter_split(split_dir):
                     images.add((si, rec.scene_id, rec.im_id))
+                    if self._image_ids is not None and rec.im_id not in self._image_ids:
+                        continue
                     for inst in rec.instances:
                         ids_seen.add(inst.obj_id)
                         if inst.obj_id != self.obj_id:

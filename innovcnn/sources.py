@@ -27,22 +27,25 @@ from datagen import bop
 from datagen.config import ConfigError
 
 from .data import DatasetError, PoseDataset
+from .errors import InnovcnnError
 
 log = logging.getLogger(__name__)
 
 __all__ = ["TrainSource", "MixedDataset", "parse_train_sources", "models_dir", "check_source",
            "resolve_keypoints", "write_keypoints_json", "training_sources"]
 
-_SOURCE_KEYS = ("root", "split", "weight")
+_SOURCE_KEYS = ("root", "split", "weight", "image_lists")
 
 
 @dataclass(frozen=True)
 class TrainSource:
     """One training split: ``root`` the dataset folder (None: the pipeline's generated dataset), ``split`` the
-    split folder's name, ``weight`` (> 0) its share of the samples."""
+    split folder's name, ``weight`` (> 0) its share of the samples, ``image_lists`` per object a file of the
+    image ids to use (:func:`innovcnn.evaluate.read_image_list`)."""
     root: str | None
     split: str
     weight: float = 1.0
+    image_lists: dict | None = None     # obj_id -> text file of the image ids to use (LINEMOD train.txt)
 
     def folder(self, default_root: str | Path) -> Path:
         return Path(self.root) if self.root is not None else Path(default_root)
@@ -79,7 +82,14 @@ def parse_train_sources(raw, base_dir: str | Path, where: str, key: str) -> list
                 raise ConfigError(f"{where}: '{k}.root' must be a folder path, got {root!r}")
             p = Path(root).expanduser()
             root = str((p if p.is_absolute() else Path(base_dir) / p).resolve())
-        out.append({"root": root, "split": split, "weight": float(weight)})
+        lists = item.get("image_lists") or {}
+        if not isinstance(lists, dict) or any(isinstance(o, bool) or not str(o).isdigit() or not isinstance(f, str)
+                                              for o, f in lists.items()):
+            raise ConfigError(f"{where}: '{k}.image_lists' must map object ids to files, got {lists!r}")
+        lists = {int(o): str(Path(f) if Path(f).is_absolute() else (Path(base_dir) / f).resolve())
+                 for o, f in lists.items()}
+        out.append({"root": root, "split": split, "weight": float(weight),
+                    **({"image_lists": lists} if lists else {})})
     return out
 
 
@@ -220,11 +230,16 @@ def training_sources(data_root: str | Path, obj_id: int, tc, run_folder: Path, f
     aug = tc.augment if tc.augment.enable else None
     parts = []
     for i, (s, r) in enumerate(zip(srcs, roots)):
+        lst = (s.image_lists or {}).get(obj_id)
         try:
+            ids = None
+            if lst is not None:
+                from .evaluate import read_image_list
+                ids = read_image_list(lst)
             parts.append(PoseDataset(r, splits=(s.split,), obj_id=obj_id, out_hw=(tc.height, tc.width),
                                      augment=aug, seed=tc.seed + i, with_vertex=False, zoom=tc.zoom,
-                                     keypoints=kpts))
-        except DatasetError as exc:
+                                     keypoints=kpts, image_ids=ids))
+        except (DatasetError, InnovcnnError) as exc:
             raise DatasetError(f"train_sources[{i}] ({r}, {s.split}): {exc}") from None
     names = [f"{r}/{s.split}" for s, r in zip(srcs, roots)]
     ds = MixedDataset(parts, [s.weight for s in srcs], names)

@@ -1,8 +1,17 @@
-# The full run: the 13 LINEMOD objects from a BOP `lm/models` folder, a folder of background photos
-# (SUN397, VOC or COCO work as they are), 10,000 rendered + 10,000 fused images per object, 640x480.
-# Edit the two paths (relative to this file, or absolute), then:
-#   datagen generate pipelines/linemod.yaml --workers 8          # add --backend dask --scheduler HOST:8786 on a cluster
-#   innovcnn run pipelines/linemod.yaml                           # generate, train PVNet + Innovation CNN, evaluate (GPU)
+# The LINEMOD protocol: the 13 LINEMOD objects from a BOP `lm/models` folder, a folder of background photos
+# (SUN397, VOC or COCO work as they are), 10,000 rendered + 10,000 fused images per object, 640x480; trained on
+# the generated images (optionally with BOP's `train_pbr` and real training images, see pvnet.train_sources),
+# scored on the real BOP `lm` test split (the BOP19 targets, instances at least 10% visible). Folders, relative
+# to this file (see pipelines/README.md):
+#   ../data/lm/             BOP LINEMOD: models/, models_eval/, test/, test_targets_bop19.json (train_pbr/ optional)
+#   ../data/lmo/            BOP Occlusion LINEMOD: models_eval/, test/, test_targets_bop19.json
+#   ../data/backgrounds/SUN397/
+# Then, on a GPU machine:
+#   innovcnn run pipelines/linemod.yaml                           # generate, train PVNet + Innovation CNN, score lm
+#   innovcnn evaluate pipelines/linemod.yaml --test-data ../data/lmo --targets ../data/lmo/test_targets_bop19.json \
+#       --objects 1 5 6 8 9 10 11 12 --out ../out/linemod_runs/report_lmo --bop-results ../out/bop
+# (datagen generate pipelines/linemod.yaml --workers 8 first where generation runs elsewhere; add
+# --backend dask --scheduler HOST:8786 on a cluster.)
 seed: 0
 output: ../out/linemod
 camera:
@@ -72,6 +81,13 @@ pvnet:
   val_every: 10
   val_images: 200
   zoom: {prob: 0.5, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
+  # train_sources replace the generated train_render + train_fuse; uncomment to add BOP's PBR images and the
+  # real training images of the LINEMOD papers (the image ids of each object's train.txt, in lm/test):
+  # train_sources:
+  #   - {split: train_render, weight: 1.0}
+  #   - {split: train_fuse, weight: 1.0}
+  #   - {root: ../data/lm, split: train_pbr, weight: 1.0}
+  #   - {root: ../data/lm, split: test, weight: 0.5, image_lists: {1: ../data/lm_splits/ape/train.txt}}
 innov:
   epochs: 50
   batch_size: 64
@@ -93,6 +109,10 @@ innov:
   alpha: 0.6
   gamma: 10.0
 evaluate:
+  data: {root: ../data/lm, split: test}          # delete to score the generated test split instead
+  test_targets: ../data/lm/test_targets_bop19.json
+  min_visib_fract: 0.1                            # as the BOP evaluation
+  # image_lists: {1: ../data/lm_splits/ape/test.txt}   # the LINEMOD papers' test split, per object
   alpha: 0.01
   t_max: 120
   tol: 0.001

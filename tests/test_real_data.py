@@ -18,7 +18,7 @@ from innovcnn.cli import main as innovcnn_main
 from innovcnn.config import PVNetTrainConfig, load_sections
 from innovcnn.data import DatasetError, PoseDataset
 from innovcnn.evaluate import EvaluationError, read_image_list, target_indices
-from innovcnn.sources import MixedDataset, training_sources
+from innovcnn.sources import MixedDataset, parse_train_sources, training_sources
 from innovcnn.train import _epoch_batches, load_checkpoint, train
 
 SEED = 5
@@ -97,6 +97,18 @@ def test_sampling_follows_the_weights(datasets, tmp_path):
     assert ds.info(6)["source"].endswith("/train") and ds.info(6)["rgb"].endswith(".png")
 
 
+def test_a_source_image_list_selects_the_real_training_images(datasets, tmp_path):
+    """LINEMOD's real training images are a listed subset of a split: ``image_lists`` per object."""
+    lst = tmp_path / "train.txt"
+    lst.write_text("000000\n000002\n")
+    raw = [{"root": str(datasets["root"]), "split": "train", "image_lists": {1: str(lst)}}]
+    tc = _tc(train_sources=parse_train_sources(raw, tmp_path, "p.yaml", "pvnet.train_sources"))
+    ds, note = training_sources(datasets["gen"], 1, tc, tmp_path, write=False)
+    assert sorted(ds.info(i)["im_id"] for i in range(len(ds))) == [0, 0, 2, 2]      # two instances an image
+    ds2, _ = training_sources(datasets["gen"], 2, tc, tmp_path, write=False)         # no list: every image
+    assert len(ds2) == 4
+
+
 def test_keypoints_by_fps_when_no_dataset_has_any(datasets, tmp_path):
     """Only the downloaded-like source: keypoints.json is made from its model as `datagen keypoints` makes it,
     written next to the run."""
@@ -157,6 +169,15 @@ def test_evaluation_on_a_real_split_scores_exactly_the_targeted_visible_instance
     assert sc["root"] == str(datasets["root"]) and sc["split"] == "test" and sc["min_visib_fract"] == 0.1
     assert not sc["generated"] and sc["instances"] == {"1": len(want)}
     assert "Scored: split `test` of" in (runs / "report" / "report.md").read_text()
+    # the same from the command line, on a pipeline that names no test data
+    plain = _pipeline(tmp_path, datasets, {})
+    assert innovcnn_main(["-q", "evaluate", plain, "--runs", str(runs), "--no-innov", "--out", str(tmp_path / "r2"),
+                          "--test-data", str(datasets["root"]), "--targets",
+                          str(datasets["root"] / "test_targets_bop19.json"), "--objects", "1"]) == 0
+    capsys.readouterr()
+    res2 = json.loads((tmp_path / "r2" / "results.json").read_text())
+    assert [(r["scene_id"], r["im_id"], r["R"]) for r in res2["per_image"]["1"]["pvnet"]] == \
+        [(r["scene_id"], r["im_id"], r["R"]) for r in rows]
 
 
 def test_min_visib_fract_and_image_lists(datasets, tmp_path):
