@@ -67,7 +67,8 @@ def cmd_run(args) -> int:
     from .pipeline import run_pipeline
     cfg = _load(args)
     res = run_pipeline(cfg, args.pipeline, device=args.device, progress=not args.quiet)
-    print(json.dumps({"report": res["report"], "timings": res["timings"]}))
+    if res.get("rank", 0) == 0:
+        print(json.dumps({"report": res["report"], "timings": res["timings"]}))
     return 0
 
 
@@ -197,7 +198,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(-1 if args.quiet else args.verbose)
-    return run_cli("innovcnn", args.fn, args, extra_errors=_expected())
+    try:
+        return run_cli("innovcnn", args.fn, args, extra_errors=_expected())
+    finally:
+        _destroy_process_group()
+
+
+def _destroy_process_group() -> None:
+    """End a torchrun run's process group (started by training), so that it exits cleanly."""
+    import torch.distributed as dist
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
 
 
 if __name__ == "__main__":

@@ -74,6 +74,11 @@ class PVNetTrainConfig:
     seed: int = 0
     net_width: float = 1.0             # channel multiplier (1.0 is the paper's net; small only for CPU tests)
     log_every: int = 20                # steps between metrics.jsonl lines
+    # under DDP (torchrun): global: batch_size is the global batch, each of the W ranks takes batch_size / W
+    # (the single-device recipe); per_rank: each rank takes batch_size (global batch x W, 1/W of the steps per
+    # epoch) and the learning rate is scaled by ddp_lr_scale: none, linear (x W) or sqrt (x sqrt W)
+    ddp_batch: str = "global"
+    ddp_lr_scale: str = "none"
     loss_beta: float = 1.0             # smooth-L1 transition of the field loss (0: L1)
     loss_norm: str = "image"           # image: per-image mask normalisation; batch: over the batch (clean-pvnet)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -177,6 +182,9 @@ def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
                 len(c.zoom.fill_jitter) != 2 or not 0 < c.zoom.fill_jitter[0] <= c.zoom.fill_jitter[1]:
             raise ConfigError(f"{where}: '{name}.zoom' needs prob in [0, 1], fill in (0, 1], shift >= 0 and "
                               f"fill_jitter [min, max] with 0 < min <= max")
+        if c.ddp_batch not in ("global", "per_rank") or c.ddp_lr_scale not in ("none", "linear", "sqrt"):
+            raise ConfigError(f"{where}: '{name}.ddp_batch' must be global or per_rank and '{name}.ddp_lr_scale' "
+                              f"none, linear or sqrt, got {c.ddp_batch!r}, {c.ddp_lr_scale!r}")
         if c.loss_norm not in LOSS_NORMS:
             raise ConfigError(f"{where}: '{name}.loss_norm' must be one of {', '.join(LOSS_NORMS)}, "
                               f"got {c.loss_norm!r}")

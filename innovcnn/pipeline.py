@@ -71,6 +71,7 @@ def train_stage(cfg: PipelineConfig, kind: str, data: Path, runs: Path, resume: 
                         pvnet_ckpt=pvnet_ckpt, progress=progress)
         if summary.get("rank", 0) == 0:   # after train()'s closing barrier: no rank can still fail
             done.write_text(json.dumps(summary, indent=1))
+        _ddp_barrier()                    # and no rank goes on (to a stage that reads done.json) before it exists
         out[oid] = summary
     return out
 
@@ -208,22 +209,49 @@ def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<p
     return table
 
 
+def _ddp_barrier() -> None:
+    """Meet the other ranks where a process group runs (torchrun); nothing otherwise."""
+    import torch.distributed as dist
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+
+
+def _ddp_wait_group(device: str):
+    """Under torchrun (WORLD_SIZE > 1): start the process group for ``device`` and return (rank, a gloo group
+    whose barrier waits up to 48 h, for the other ranks to wait out rank 0's generation); else (0, None)."""
+    import os
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return 0, None
+    from datetime import timedelta
+    import torch.distributed as dist
+    from .train import _distributed, resolve_device
+    rank, _, _ = _distributed(resolve_device(device))
+    return rank, dist.new_group(backend="gloo", timeout=timedelta(hours=48))
+
+
 def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, progress: bool = True) -> dict:
     """generate -> train PVNet -> train Innovation -> evaluate, each resuming."""
     from datagen.generate import generate
-    load_sections(cfg, where)                       # fail on a bad section before hours of generation
+    pv, _, _ = load_sections(cfg, where)            # fail on a bad section before hours of generation
     data = Path(cfg.output)
     runs = runs_root(cfg)
     t0 = time.perf_counter()
     timings = {}
-    gen_summary = generate(cfg, out=data, resume=True, progress=progress)
-    timings["generate_s"] = gen_summary["seconds"]
+    rank, wait = _ddp_wait_group(device or pv.device)
+    if rank == 0:                                   # under torchrun only rank 0 generates; the others wait
+        gen_summary = generate(cfg, out=data, resume=True, progress=progress)
+        timings["generate_s"] = gen_summary["seconds"]
+    if wait is not None:
+        import torch.distributed as dist
+        dist.barrier(group=wait)
     t = time.perf_counter()
     train_stage(cfg, "pvnet", data, runs, device=device, where=where, progress=progress)
     timings["train_pvnet_s"] = round(time.perf_counter() - t, 1)
     t = time.perf_counter()
     train_stage(cfg, "innov", data, runs, device=device, where=where, progress=progress)
     timings["train_innov_s"] = round(time.perf_counter() - t, 1)
+    if rank != 0:                                   # evaluation and the report are rank 0's
+        return {"report": None, "timings": timings, "summaries": [], "rank": rank}
     t = time.perf_counter()
     rep = evaluate_stage(cfg, data, runs, device=device, where=where, progress=progress,
                          extra_settings={"timings": timings})

@@ -186,9 +186,10 @@ def gt_noise_state(mask: torch.Tensor, kpts_2d: torch.Tensor, noise: float, gene
 
 
 def innov_step(net, optimizer, img, X0, Xgt, mask, tc: InnovTrainConfig, scaler=None,
-               prec: Precision | None = None) -> tuple[list, int]:
+               prec: Precision | None = None, as_tensors: bool = False) -> tuple[list, int]:
     """The T inner updates of one batch (the net under ``prec``'s autocast when given; losses in fp32).
-    Returns (per-update loss dicts, optimiser steps taken)."""
+    Returns (per-update loss dicts, optimiser steps taken); the values are floats, or with ``as_tensors``
+    detached 0-dim tensors left on the device (no host synchronisation)."""
     m = mask.float().unsqueeze(1)
     X = X0 * m
     losses, steps, total = [], 0, None
@@ -207,7 +208,8 @@ def innov_step(net, optimizer, img, X0, Xgt, mask, tc: InnovTrainConfig, scaler=
             steps += 1
         else:
             total = loss if total is None else total + loss
-        losses.append({"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in parts.items()}})
+        rec = {"loss": loss.detach(), **{k: v.detach() for k, v in parts.items()}}
+        losses.append(rec if as_tensors else {k: float(v) for k, v in rec.items()})
         step_dir = out["innov"].detach().float() if tc.update == "predicted" else (X - Xgt)
         X = (X - tc.alpha * step_dir) * m
     if tc.backprop == "end":
@@ -244,6 +246,20 @@ def _distributed(dev: torch.device) -> tuple[int, int, torch.device]:
             torch.cuda.set_device(dev)
         torch.distributed.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
     return torch.distributed.get_rank(), ws, dev
+
+
+def ddp_batch_rule(tc, world: int) -> tuple[int, float]:
+    """(samples per rank per step, learning-rate factor) under ``world`` ranks (``tc.ddp_batch``,
+    ``tc.ddp_lr_scale``): ``global`` splits ``batch_size`` over the ranks (the learning rate unchanged);
+    ``per_rank`` gives each rank ``batch_size`` and scales the learning rate by 1, W or sqrt(W)."""
+    if world <= 1:
+        return tc.batch_size, 1.0
+    if tc.ddp_batch == "global":
+        if tc.batch_size % world:
+            raise TrainError(f"batch_size {tc.batch_size} is the global batch (ddp_batch: global) and must be a "
+                             f"multiple of the {world} ranks; or set ddp_batch: per_rank")
+        return tc.batch_size // world, 1.0
+    return tc.batch_size, {"none": 1.0, "linear": float(world), "sqrt": math.sqrt(world)}[tc.ddp_lr_scale]
 
 
 def _barrier(world: int) -> None:
@@ -413,6 +429,10 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     if kind not in ("pvnet", "innov"):
         raise TrainError(f"unknown model kind {kind!r} (pvnet or innov)")
     rank, world, dev = _distributed(resolve_device(device or tc.device))
+    rank_batch, lr_factor = ddp_batch_rule(tc, world)
+    if world > 1 and rank == 0:
+        log.info("DDP: %d ranks x %d samples a step (global batch %d, ddp_batch %s), learning rate x %g",
+                 world, rank_batch, rank_batch * world, tc.ddp_batch, lr_factor)
     rdir = run_dir(out, kind, obj_id)
     ckpt_path = rdir / "checkpoint.pt"
     if ckpt_path.exists() and not resume:
@@ -496,7 +516,7 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     metrics = open(rdir / "metrics.jsonl", "a") if rank == 0 else None
     t_start = time.perf_counter()
     val_s = 0.0                        # time spent validating, left out of the training time
-    first_loss = last_loss = None
+    first_loss = last_loss = last_loss_t = None
     stopped = False
     total_steps = tc.max_steps or None
     loader = _Loader(ds, tc.num_workers, pin=dev.type == "cuda")
@@ -507,7 +527,7 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     try:
         for epoch in range(epoch0, tc.epochs):
             ds.set_epoch(epoch)
-            batches = _epoch_batches(len(ds), tc.batch_size, tc.seed, epoch, rank, world,
+            batches = _epoch_batches(len(ds), rank_batch, tc.seed, epoch, rank, world,
                                      getattr(ds, "probabilities", None))
             spe = max(len(batches), 1) * (tc.T if kind == "innov" and tc.backprop == "each" else 1)
             start_b = batch0 if epoch == epoch0 else 0
@@ -515,7 +535,7 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
             run_loss, run_n = 0.0, 0
             for bi, samples in enumerate(loader.epoch(epoch, batches[start_b:]), start=start_b):
                 b = _stack(samples, dev)
-                lr = learning_rate(tc, epoch, step, spe)
+                lr = learning_rate(tc, epoch, step, spe) * lr_factor
                 for g in optimizer.param_groups:
                     g["lr"] = lr
                 if kind == "pvnet":
@@ -525,7 +545,7 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                                              tc.loss_beta, tc.loss_norm)
                     optimizer.zero_grad(set_to_none=True)
                     backward_step(loss, optimizer, scaler)
-                    rec = {"loss": float(loss.detach()), **{k: float(v.detach()) for k, v in parts.items()}}
+                    rec_t = {"loss": loss.detach(), **{k: v.detach() for k, v in parts.items()}}
                     n_steps = 1
                 else:
                     with torch.no_grad():
@@ -537,16 +557,21 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                             gen = torch.Generator().manual_seed(int(np.random.SeedSequence(
                                 [tc.seed, epoch, bi, 5]).generate_state(1)[0]))
                             X0 = gt_noise_state(b["mask"], b["kpts_2d"], tc.noise, gen)
-                    recs, n_steps = innov_step(model, optimizer, b["img"], X0, b["vertex"], b["mask"], tc, scaler, prec)
-                    rec = {k: float(np.mean([r[k] for r in recs])) for k in recs[0]}
-                    rec["loss_per_update"] = [r["loss"] for r in recs]
+                    recs, n_steps = innov_step(model, optimizer, b["img"], X0, b["vertex"], b["mask"], tc, scaler,
+                                               prec, as_tensors=True)
+                    rec_t = {k: torch.stack([r[k] for r in recs]).mean() for k in recs[0]}
+                    rec_t["loss_per_update"] = torch.stack([r["loss"] for r in recs])
+                # the losses stay on the device; the host reads them only for a metrics line (every log_every
+                # steps), the first step and the epoch's mean: no synchronisation on the other steps
                 step += n_steps
                 bar.update(n_steps)
-                first_loss = rec["loss"] if first_loss is None else first_loss
-                last_loss = rec["loss"]
-                run_loss += rec["loss"]
+                if first_loss is None:
+                    first_loss = float(rec_t["loss"])
+                last_loss_t = rec_t["loss"]
+                run_loss = run_loss + rec_t["loss"]
                 run_n += 1
                 if metrics is not None and (step - n_steps) // tc.log_every != step // tc.log_every:
+                    rec = {k: (v.tolist() if v.ndim else float(v)) for k, v in rec_t.items()}
                     metrics.write(json.dumps({"epoch": epoch, "step": step, "lr": lr, **rec,
                                               "time_s": round(time.perf_counter() - t_start, 2),
                                               "train_s": round(time.perf_counter() - t_start - val_s, 2)}) + "\n")
@@ -572,7 +597,7 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                 break
             validating = bool(tc.val_every and (epoch + 1) % tc.val_every == 0)
             if metrics is not None:
-                rec = {"epoch": epoch, "step": step, "lr": lr, "epoch_loss": run_loss / max(run_n, 1)}
+                rec = {"epoch": epoch, "step": step, "lr": lr, "epoch_loss": float(run_loss) / max(run_n, 1)}
                 if validating:             # rank 0, on the unwrapped model; the others wait at the barrier
                     t_val = time.perf_counter()
                     rec["val"] = validate(kind, model, pvnet, data_root, obj_id, tc, dev, prec)
@@ -588,6 +613,8 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
         bar.close()
         if metrics is not None:
             metrics.close()
+    if last_loss_t is not None:
+        last_loss = float(last_loss_t)
     secs = time.perf_counter() - t_start - val_s
     _barrier(world)                    # every rank has finished and rank 0 has saved
     summary = {"kind": kind, "obj_id": obj_id, "rank": rank, "steps": step, "seconds": round(secs, 1), "device": str(dev),

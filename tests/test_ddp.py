@@ -42,7 +42,7 @@ def test_validation_at_the_last_epoch_finishes_for_two_objects(ddp_data, tmp_pat
     """Validation on rank 0 alone at the last epoch used to leave the other rank in a collective (hang with
     two objects, 'Connection closed by peer' with one). 31 samples on 2 ranks with batch 8: rank shares of 16
     and 15 used to give 2 batches against 1."""
-    r = _run(tmp_path, ddp_data, {"epochs": 2, "val_every": 2}, objects=(1, 2))
+    r = _run(tmp_path, ddp_data, {"epochs": 2, "val_every": 2, "ddp_batch": "per_rank"}, objects=(1, 2))
     assert r.returncode == 0, r.stderr[-3000:]
     for oid in (1, 2):
         rd = tmp_path / "runs" / "pvnet" / f"obj_{oid:06d}"
@@ -51,6 +51,46 @@ def test_validation_at_the_last_epoch_finishes_for_two_objects(ddp_data, tmp_pat
         recs = [json.loads(x) for x in (rd / "metrics.jsonl").read_text().splitlines()]
         assert any(rec.get("val") for rec in recs)                           # the last epoch validated
         assert json.loads((rd / "done.json").read_text())["steps"] == 4
+
+
+@pytest.mark.parametrize("rule,steps,lr", [({}, 4, 1e-3), ({"ddp_batch": "per_rank", "ddp_lr_scale": "linear"}, 2, 2e-3),
+                                           ({"ddp_batch": "per_rank", "ddp_lr_scale": "sqrt"}, 2, 2 ** 0.5 * 1e-3)])
+def test_the_global_batch_rule(ddp_data, tmp_path, rule, steps, lr):
+    """ddp_batch global (the default): batch 8 is the global batch, 4 per rank, as many steps as on one device
+    (31 samples padded to 32: 16 per rank, 4 steps) and the same learning rate; per_rank: 8 per rank, half
+    the steps, the learning rate scaled as asked."""
+    r = _run(tmp_path, ddp_data, {"epochs": 1, "val_every": 0, **rule})
+    assert r.returncode == 0, r.stderr[-3000:]
+    rd = tmp_path / "runs" / "pvnet" / "obj_000001"
+    (rec,) = [json.loads(x) for x in (rd / "metrics.jsonl").read_text().splitlines() if "epoch_loss" in x]
+    assert rec["step"] == steps and rec["lr"] == pytest.approx(lr, rel=1e-9)
+
+
+def test_global_batch_must_divide_over_the_ranks():
+    tc = T.PVNetTrainConfig(batch_size=6)
+    assert T.ddp_batch_rule(tc, 1) == (6, 1.0) and T.ddp_batch_rule(tc, 2) == (3, 1.0)
+    with pytest.raises(T.TrainError, match="multiple of the 4 ranks"):
+        T.ddp_batch_rule(tc, 4)
+
+
+def test_run_under_torchrun_generates_on_rank_0_only(tmp_path):
+    """`innovcnn run` under torchrun: rank 0 generates while rank 1 waits (two ranks generating the same
+    folder used to collide), both train, rank 0 alone evaluates and reports; the process group is ended."""
+    from gen_fixture import SMALL_CAM, small_pipeline
+    tiny = {"max_steps": 1, "batch_size": 2, "height": 48, "width": 64, "net_width": 0.25, "num_workers": 0,
+            "precision": "fp32", "val_every": 0}
+    p = small_pipeline(tmp_path, rendered=4, test=2, objects=None, camera=SMALL_CAM,
+                       pvnet={**tiny, "objects": [1], "splits": ["train_render"]},
+                       innov={**tiny, "objects": [1], "splits": ["train_render"]},
+                       evaluate={"objects": [1], "t_max": 1, "overlays": 0})
+    r = subprocess.run([TORCHRUN, "--nproc_per_node", "2", "-m", "innovcnn.cli", "-q", "run", str(p)],
+                       capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stderr[-3000:]
+    printed = [json.loads(x) for x in r.stdout.splitlines() if x.startswith("{")]
+    assert len(printed) == 1 and printed[0]["report"].endswith("report.md")      # one report, rank 0's
+    assert "generate_s" in printed[0]["timings"]
+    assert len(list((tmp_path / "out" / "train_render").rglob("rgb/*.jpg"))) == 8     # 4 per object
+    assert (tmp_path / "out_runs" / "innov" / "obj_000001" / "done.json").is_file()
 
 
 def test_equal_shards():

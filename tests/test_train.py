@@ -162,7 +162,7 @@ def test_innovation_from_pvnet_needs_checkpoint(tiny_data, tmp_path):
 
 
 def test_ddp_with_torchrun_splits_the_data(tiny_data, tmp_path):
-    """WORLD_SIZE > 1 (torchrun, gloo on CPU): each rank takes its share of every epoch, rank 0 saves."""
+    """WORLD_SIZE > 1 (torchrun, gloo on CPU): each rank takes its share of every epoch and batch, rank 0 saves."""
     import shutil
     import subprocess
     import sys
@@ -177,7 +177,8 @@ def test_ddp_with_torchrun_splits_the_data(tiny_data, tmp_path):
                         "pvnet", "--out", str(tmp_path / "runs")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     ck = load_checkpoint(tmp_path / "runs" / "pvnet" / "obj_000001" / "checkpoint.pt", "pvnet")
-    assert ck["meta"]["epoch"] == 2 and ck["meta"]["step"] == 2 * (64 // 2 // 8)
+    # batch 8 is the global batch (ddp_batch: global): 4 per rank, as many steps as on one device
+    assert ck["meta"]["epoch"] == 2 and ck["meta"]["step"] == 2 * (64 // 8)
 
 
 def test_persistent_workers_give_the_in_process_batches(tiny_data, tmp_path):
