@@ -2,6 +2,12 @@
 
 Masks are random smooth blobs covering about 15% of the image; the field is the exact one from
 datagen.targets.vector_field with 5 degrees of angle noise and 10% outlier pixels, like a trained network's.
+Each case runs twice in the same process: with the refit as it was (one image at a time, a host
+synchronisation per image, keypoint block and Gauss-Newton step: "per-image") and as it is (all rows together,
+no synchronisation inside the refit on a GPU: "batched"); the keypoints of the two must agree. The host reads
+per call (``bool``, ``item``, ``tolist``, ``nonzero`` and boolean-mask indexing: each a synchronisation on a
+GPU) are counted on the CPU with the GPU's code path (no early exit), and on CUDA with
+``torch.cuda.set_sync_debug_mode``.
 
     .venv/bin/python bench/voting.py [--threads N] [--repeats R] [--batch 1 8] [--refit-pixels N]
 """
@@ -16,6 +22,7 @@ import numpy as np
 import torch
 
 from datagen.targets import vector_field
+from innovcnn import voting as V
 from innovcnn.voting import ransac_voting
 
 
@@ -62,6 +69,137 @@ def make_batch(h: int, w: int, batch: int, seed: int):
     return torch.from_numpy(np.stack(masks)), torch.from_numpy(np.stack(fields)), np.stack(truth)
 
 
+def refit_per_image(hyp, pts, vec, usable, tan_t, refine_iters, refine_tol, chunk_elems, early_exit=None):
+    """The refit before it was vectorised (the baseline of this benchmark): one image at a time, one host
+    synchronisation (``bool(live.any())``) per image, keypoint block and Gauss-Newton step."""
+    G, K, _, P = vec.shape
+    out = hyp.clone()
+    n_inl = torch.zeros((G, K), dtype=torch.long, device=hyp.device)
+    k_blk = max(1, chunk_elems // (4 * P))
+    for g in range(G):
+        px, py = pts[g, 0], pts[g, 1]
+        for k0 in range(0, K, k_blk):
+            ks = slice(k0, k0 + k_blk)
+            vx, vy = vec[g, ks, 0], vec[g, ks, 1]
+            k = vx.shape[0]
+            coef = V._wedge_coef(px, py, vx, vy, usable[g, ks], tan_t)  # (6, k, P)
+            # rows of sum(w n n^T) and sum(w n (n . p)), n = (-vy, vx) the normal: I - v v^T = n n^T
+            nrm = torch.stack([-vy, vx, torch.addcmul(vx * py, vy, px, value=-1.0)], 1)  # (k, 3, P)
+            lhs = torch.empty((k, 3, P), dtype=vx.dtype, device=vx.device)
+            x = hyp[g, ks]
+            live = torch.ones(k, dtype=torch.bool, device=x.device)
+            for it in range(refine_iters + 1):
+                hx, hy = x[:, 0:1], x[:, 1:2]
+                u = torch.addcmul(coef[2], coef[0], hx).addcmul_(coef[1], hy)  # inlier iff u > 0 and w > 0
+                w = torch.addcmul(coef[5], coef[3], hx).addcmul_(coef[4], hy)
+                wgt = torch.minimum(u, w).gt_(0)  # 1.0 on inliers, 0.0 elsewhere
+                cnt = wgt.sum(-1)
+                if it == 0:  # perpendicular least squares
+                    torch.mul(nrm[:, :2], wgt[:, None], out=lhs[:, :2])
+                    m = torch.bmm(lhs[:, :2], nrm.transpose(1, 2))  # (k, 2, 3): [A | b]
+                    a11, a12, a22, b1, b2 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1], m[:, 0, 2], m[:, 1, 2]
+                else:  # Gauss-Newton on e = tan(angle from v to x - p) = cross / dot, de/dx ~ (-dy, dx) / r^2
+                    # u + w = 2 tan_t dot(v, x - p) > 0 on inliers, w - u = 2 cross(v, x - p)
+                    torch.div((w - u).mul_(tan_t), u.add_(w).clamp_min_(1e-30), out=lhs[:, 2])
+                    dx, dy = hx - px, hy - py
+                    q = wgt.div_(torch.addcmul(dx * dx, dy, dy).clamp_min_(1e-12))  # inlier / r^2
+                    torch.mul(dy, q, out=lhs[:, 0]).neg_()
+                    torch.mul(dx, q, out=lhs[:, 1])
+                    m = torch.bmm(lhs[:, :2], lhs.transpose(1, 2))  # (k, 2, 3): [J^T J | J^T e]
+                    a11, a12, a22 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
+                    # x_new = x - H^-1 g, written as H x_new = H x - g to share the solve below
+                    b1 = a11 * x[:, 0] + a12 * x[:, 1] - m[:, 0, 2]
+                    b2 = a12 * x[:, 0] + a22 * x[:, 1] - m[:, 1, 2]
+                det = a11 * a22 - a12 * a12
+                ok = (det > 1e-8 * (a11 + a22) ** 2) & (cnt >= 2)
+                safe = torch.where(ok, det, torch.ones_like(det))
+                x_new = torch.stack([(a22 * b1 - a12 * b2) / safe, (a11 * b2 - a12 * b1) / safe], -1)
+                move = ok & torch.isfinite(x_new).all(-1) & live
+                x_new = torch.where(move[:, None], x_new, x)
+                n_inl[g, ks] = torch.where(live, cnt.to(torch.long), n_inl[g, ks])
+                if it:  # a keypoint stops once its step is below refine_tol
+                    live = live & ((x_new - x).abs().amax(-1) >= refine_tol)
+                x = x_new
+                if not bool(live.any()):
+                    break
+            out[g, ks] = x
+    return out, n_inl
+
+
+
+class HostReads:
+    """Counts the tensor -> host reads of torch calls made inside it (each a device synchronisation on a GPU)."""
+
+    NAMES = ("__bool__", "item", "tolist", "nonzero", "__int__", "__float__", "__index__")
+
+    def __enter__(self):
+        self.n, self.saved = 0, {}
+        for name in self.NAMES:
+            orig = getattr(torch.Tensor, name)
+            self.saved[name] = orig
+
+            def counted(t, *a, _orig=orig, **k):
+                self.n += 1
+                return _orig(t, *a, **k)
+            setattr(torch.Tensor, name, counted)
+        self.saved_getitem = torch.Tensor.__getitem__
+        self.saved_setitem = torch.Tensor.__setitem__
+
+        def is_mask(idx):
+            items = idx if isinstance(idx, tuple) else (idx,)
+            return any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in items)
+
+        def getitem(t, idx, _orig=self.saved_getitem):
+            self.n += is_mask(idx)
+            return _orig(t, idx)
+
+        def setitem(t, idx, v, _orig=self.saved_setitem):
+            self.n += is_mask(idx)
+            return _orig(t, idx, v)
+        torch.Tensor.__getitem__, torch.Tensor.__setitem__ = getitem, setitem
+        return self
+
+    def __exit__(self, *exc):
+        for name, orig in self.saved.items():
+            setattr(torch.Tensor, name, orig)
+        torch.Tensor.__getitem__, torch.Tensor.__setitem__ = self.saved_getitem, self.saved_setitem
+
+
+def with_refit(refit, early_exit=None):
+    """Make voting use ``refit`` (early exit forced on or off, None: the device's default)."""
+    def run(*a, **k):
+        return refit(*a, early_exit=early_exit, **k)
+    V._refit = run
+
+
+def count_reads(mask, field, refit, **kwargs) -> int:
+    with_refit(refit, early_exit=False)          # the GPU's path, on whatever device runs it
+    try:
+        with HostReads() as c:
+            ransac_voting(mask, field, seed=0, **kwargs)
+        return c.n
+    finally:
+        V._refit = REFIT
+
+
+def cuda_syncs(mask, field, refit, **kwargs) -> int:
+    """Synchronisations CUDA reports in one call (warnings of set_sync_debug_mode)."""
+    import warnings
+    with_refit(refit)
+    try:
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            torch.cuda.set_sync_debug_mode("warn")
+            ransac_voting(mask.cuda(), field.cuda(), seed=0, **kwargs)
+            torch.cuda.set_sync_debug_mode("default")
+        return sum("synchroniz" in str(x.message) for x in w)
+    finally:
+        V._refit = REFIT
+
+
+REFIT = V._refit
+
+
 def time_voting(mask, field, device, repeats, **kwargs):
     mask, field = mask.to(device), field.to(device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
@@ -88,20 +226,39 @@ def main() -> None:
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
     print(f"torch {torch.__version__}, CPU threads {torch.get_num_threads()}, devices {[str(d) for d in devices]}, "
           f"refit_pixels {args.refit_pixels}")
-    head = ("device", "size", "batch", "mask px", "ms/img min", "ms/img med", "max err px")
-    print(f"{head[0]:6} {head[1]:>8} {head[2]:>5} {head[3]:>8} {head[4]:>10} {head[5]:>10} {head[6]:>10}")
+    head = ("device", "size", "batch", "mask px", "refit", "ms/img min", "ms/img med", "speed-up", "max err px",
+            "host reads")
+    print(f"{head[0]:6} {head[1]:>8} {head[2]:>5} {head[3]:>8} {head[4]:>10} {head[5]:>10} {head[6]:>10} "
+          f"{head[7]:>8} {head[8]:>10} {head[9]:>10}")
     for h, w in ((120, 160), (480, 640)):
         for batch in args.batch:
             mask, field, truth = make_batch(h, w, batch, seed=batch)
             for device in devices:
                 small = h * w * batch <= 120 * 160 * 8 or device.type == "cuda"
                 reps = args.repeats if small else max(3, args.repeats // 4)
-                times, kpts = time_voting(mask, field, device, reps, refit_pixels=args.refit_pixels)
-                err = np.linalg.norm(kpts - truth, axis=-1).max()
-                px = int(mask.sum()) // batch
-                size = f"{h}x{w}"
-                print(f"{device.type:6} {size:>8} {batch:5d} {px:8d} {1e3 * min(times) / batch:10.2f} "
-                      f"{1e3 * statistics.median(times) / batch:10.2f} {err:10.2f}")
+                res = {}
+                for name, refit in (("per-image", refit_per_image), ("batched", REFIT)):
+                    with_refit(refit)
+                    try:
+                        times, kpts = time_voting(mask, field, device, reps, refit_pixels=args.refit_pixels)
+                    finally:
+                        V._refit = REFIT
+                    if device.type == "cuda":
+                        reads = cuda_syncs(mask, field, refit, refit_pixels=args.refit_pixels)
+                    else:
+                        reads = count_reads(mask, field, refit, refit_pixels=args.refit_pixels)
+                    res[name] = (times, kpts, reads)
+                base = min(res["per-image"][0])
+                same = np.allclose(res["per-image"][1], res["batched"][1], atol=1e-4, equal_nan=True)
+                for name, (times, kpts, reads) in res.items():
+                    err = np.linalg.norm(kpts - truth, axis=-1).max()
+                    px = int(mask.sum()) // batch
+                    size = f"{h}x{w}"
+                    print(f"{device.type:6} {size:>8} {batch:5d} {px:8d} {name:>10} {1e3 * min(times) / batch:10.2f} "
+                          f"{1e3 * statistics.median(times) / batch:10.2f} {base / min(times):8.2f} {err:10.2f} "
+                          f"{reads:10d}")
+                if not same:
+                    raise SystemExit(f"{device} {h}x{w} batch {batch}: the two refits give other keypoints")
 
 
 if __name__ == "__main__":

@@ -330,8 +330,8 @@ def _vote(lins, vals, W, K, pairs, *, num_hyp, thresh, max_rounds, confidence, m
     cov = _hypothesis_cov(pool_h, pool_c, best_cnt, R, cov_min_ratio, cov_floor).view(G, K, 2, 2)
     kpt = kpt + centre[:, None]
     lost = (best_cnt <= 0).view(G, K)
-    kpt[lost] = float("nan")
-    cov[lost] = float("nan")
+    kpt = torch.where(lost[..., None], torch.full_like(kpt, float("nan")), kpt)
+    cov = torch.where(lost[..., None, None], torch.full_like(cov, float("nan")), cov)
     return kpt, cov, n_inl, best_cnt.clamp_min(0).view(G, K), rounds.view(G, K)
 
 
@@ -353,7 +353,7 @@ def _count(hyp, coef, rows, buf_u, buf_w, r_blk, m_blk):
     return cnt
 
 
-def _refit(hyp, pts, vec, usable, tan_t, refine_iters, refine_tol, chunk_elems):
+def _refit(hyp, pts, vec, usable, tan_t, refine_iters, refine_tol, chunk_elems, early_exit=None):
     """Refine each best hypothesis over the refit pixels.
 
     First the least-squares point of the hypothesis' inlier lines, sum(I - v v^T) x = sum(I - v v^T) p; then
@@ -363,62 +363,76 @@ def _refit(hyp, pts, vec, usable, tan_t, refine_iters, refine_tol, chunk_elems):
     The angular residual is the maximum-likelihood cost for angular noise and, unlike the perpendicular
     distance, is not biased towards the mask for keypoints far outside it.
 
+    All (image, keypoint) rows are refined together, in blocks of rows that may span images, with no host
+    synchronisation on a GPU (every block runs all ``refine_iters`` steps, a stopped row no longer moving); on
+    the CPU a block stops as soon as none of its rows moves (the same result, sooner; ``early_exit`` forces
+    either).
+
     hyp: (G, K, 2) centred px; pts: (G, 2, P); vec: (G, K, 2, P) unit; usable: (G, K, P).
     Returns (G, K, 2) centred px and (G, K) inlier counts of the last step. Where the inlier lines fix no
     point, the previous estimate (at first the hypothesis) is kept.
     """
     G, K, _, P = vec.shape
+    R = G * K
+    device = hyp.device
+    early_exit = device.type == "cpu" if early_exit is None else bool(early_exit)
+    hyp = hyp.reshape(R, 2)
     out = hyp.clone()
-    n_inl = torch.zeros((G, K), dtype=torch.long, device=hyp.device)
-    k_blk = max(1, chunk_elems // (4 * P))
-    for g in range(G):
-        px, py = pts[g, 0], pts[g, 1]
-        for k0 in range(0, K, k_blk):
-            ks = slice(k0, k0 + k_blk)
-            vx, vy = vec[g, ks, 0], vec[g, ks, 1]
-            k = vx.shape[0]
-            coef = _wedge_coef(px, py, vx, vy, usable[g, ks], tan_t)  # (6, k, P)
-            # rows of sum(w n n^T) and sum(w n (n . p)), n = (-vy, vx) the normal: I - v v^T = n n^T
-            nrm = torch.stack([-vy, vx, torch.addcmul(vx * py, vy, px, value=-1.0)], 1)  # (k, 3, P)
-            lhs = torch.empty((k, 3, P), dtype=vx.dtype, device=vx.device)
-            x = hyp[g, ks]
-            live = torch.ones(k, dtype=torch.bool, device=x.device)
-            for it in range(refine_iters + 1):
-                hx, hy = x[:, 0:1], x[:, 1:2]
-                u = torch.addcmul(coef[2], coef[0], hx).addcmul_(coef[1], hy)  # inlier iff u > 0 and w > 0
-                w = torch.addcmul(coef[5], coef[3], hx).addcmul_(coef[4], hy)
-                wgt = torch.minimum(u, w).gt_(0)  # 1.0 on inliers, 0.0 elsewhere
-                cnt = wgt.sum(-1)
-                if it == 0:  # perpendicular least squares
-                    torch.mul(nrm[:, :2], wgt[:, None], out=lhs[:, :2])
-                    m = torch.bmm(lhs[:, :2], nrm.transpose(1, 2))  # (k, 2, 3): [A | b]
-                    a11, a12, a22, b1, b2 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1], m[:, 0, 2], m[:, 1, 2]
-                else:  # Gauss-Newton on e = tan(angle from v to x - p) = cross / dot, de/dx ~ (-dy, dx) / r^2
-                    # u + w = 2 tan_t dot(v, x - p) > 0 on inliers, w - u = 2 cross(v, x - p)
-                    torch.div((w - u).mul_(tan_t), u.add_(w).clamp_min_(1e-30), out=lhs[:, 2])
-                    dx, dy = hx - px, hy - py
-                    q = wgt.div_(torch.addcmul(dx * dx, dy, dy).clamp_min_(1e-12))  # inlier / r^2
-                    torch.mul(dy, q, out=lhs[:, 0]).neg_()
-                    torch.mul(dx, q, out=lhs[:, 1])
-                    m = torch.bmm(lhs[:, :2], lhs.transpose(1, 2))  # (k, 2, 3): [J^T J | J^T e]
-                    a11, a12, a22 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
-                    # x_new = x - H^-1 g, written as H x_new = H x - g to share the solve below
-                    b1 = a11 * x[:, 0] + a12 * x[:, 1] - m[:, 0, 2]
-                    b2 = a12 * x[:, 0] + a22 * x[:, 1] - m[:, 1, 2]
-                det = a11 * a22 - a12 * a12
-                ok = (det > 1e-8 * (a11 + a22) ** 2) & (cnt >= 2)
-                safe = torch.where(ok, det, torch.ones_like(det))
-                x_new = torch.stack([(a22 * b1 - a12 * b2) / safe, (a11 * b2 - a12 * b1) / safe], -1)
-                move = ok & torch.isfinite(x_new).all(-1) & live
-                x_new = torch.where(move[:, None], x_new, x)
-                n_inl[g, ks] = torch.where(live, cnt.to(torch.long), n_inl[g, ks])
-                if it:  # a keypoint stops once its step is below refine_tol
-                    live = live & ((x_new - x).abs().amax(-1) >= refine_tol)
-                x = x_new
-                if not bool(live.any()):
-                    break
-            out[g, ks] = x
-    return out, n_inl
+    n_inl = torch.zeros(R, dtype=torch.long, device=device)
+    vec = vec.reshape(R, 2, P)
+    usable = usable.reshape(R, P)
+    img_of_row = torch.arange(R, device=device) // K
+    r_blk = max(1, chunk_elems // (4 * P))
+    for r0 in range(0, R, r_blk):
+        rs = slice(r0, r0 + r_blk)
+        p_rows = pts.index_select(0, img_of_row[rs])  # (k, 2, P): each row's image pixels
+        px, py = p_rows[:, 0], p_rows[:, 1]
+        vx, vy = vec[rs, 0], vec[rs, 1]
+        k = vx.shape[0]
+        coef = _wedge_coef(px, py, vx, vy, usable[rs], tan_t)  # (6, k, P)
+        # rows of sum(w n n^T) and sum(w n (n . p)), n = (-vy, vx) the normal: I - v v^T = n n^T
+        nrm = torch.stack([-vy, vx, torch.addcmul(vx * py, vy, px, value=-1.0)], 1)  # (k, 3, P)
+        lhs = torch.empty((k, 3, P), dtype=vx.dtype, device=device)
+        x = hyp[rs]
+        cnt_out = n_inl[rs]
+        live = torch.ones(k, dtype=torch.bool, device=device)
+        for it in range(refine_iters + 1):
+            hx, hy = x[:, 0:1], x[:, 1:2]
+            u = torch.addcmul(coef[2], coef[0], hx).addcmul_(coef[1], hy)  # inlier iff u > 0 and w > 0
+            w = torch.addcmul(coef[5], coef[3], hx).addcmul_(coef[4], hy)
+            wgt = torch.minimum(u, w).gt_(0)  # 1.0 on inliers, 0.0 elsewhere
+            cnt = wgt.sum(-1)
+            if it == 0:  # perpendicular least squares
+                torch.mul(nrm[:, :2], wgt[:, None], out=lhs[:, :2])
+                m = torch.bmm(lhs[:, :2], nrm.transpose(1, 2))  # (k, 2, 3): [A | b]
+                a11, a12, a22, b1, b2 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1], m[:, 0, 2], m[:, 1, 2]
+            else:  # Gauss-Newton on e = tan(angle from v to x - p) = cross / dot, de/dx ~ (-dy, dx) / r^2
+                # u + w = 2 tan_t dot(v, x - p) > 0 on inliers, w - u = 2 cross(v, x - p)
+                torch.div((w - u).mul_(tan_t), u.add_(w).clamp_min_(1e-30), out=lhs[:, 2])
+                dx, dy = hx - px, hy - py
+                q = wgt.div_(torch.addcmul(dx * dx, dy, dy).clamp_min_(1e-12))  # inlier / r^2
+                torch.mul(dy, q, out=lhs[:, 0]).neg_()
+                torch.mul(dx, q, out=lhs[:, 1])
+                m = torch.bmm(lhs[:, :2], lhs.transpose(1, 2))  # (k, 2, 3): [J^T J | J^T e]
+                a11, a12, a22 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
+                # x_new = x - H^-1 g, written as H x_new = H x - g to share the solve below
+                b1 = a11 * x[:, 0] + a12 * x[:, 1] - m[:, 0, 2]
+                b2 = a12 * x[:, 0] + a22 * x[:, 1] - m[:, 1, 2]
+            det = a11 * a22 - a12 * a12
+            ok = (det > 1e-8 * (a11 + a22) ** 2) & (cnt >= 2)
+            safe = torch.where(ok, det, torch.ones_like(det))
+            x_new = torch.stack([(a22 * b1 - a12 * b2) / safe, (a11 * b2 - a12 * b1) / safe], -1)
+            move = ok & torch.isfinite(x_new).all(-1) & live
+            x_new = torch.where(move[:, None], x_new, x)
+            cnt_out = torch.where(live, cnt.to(torch.long), cnt_out)
+            if it:  # a keypoint stops once its step is below refine_tol
+                live = live & ((x_new - x).abs().amax(-1) >= refine_tol)
+            x = x_new
+            if early_exit and not bool(live.any()):
+                break
+        out[rs] = x
+        n_inl[rs] = cnt_out
+    return out.view(G, K, 2), n_inl.view(G, K)
 
 
 def _hypothesis_cov(pool_h, pool_c, best_cnt, R, cov_min_ratio, cov_floor):
