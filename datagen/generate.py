@@ -273,13 +273,17 @@ def _disk_full_error(where: Path, exc: BaseException | None = None) -> Generatio
 
 
 def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
-              run_id: str | None = None) -> ShardResult:
+              run_id: str | None = None, slot: int | None = None) -> ShardResult:
     """Generate and write one shard (in a worker process).
 
     ``threads`` > 0 sets LP_NUM_THREADS before this process's GL context starts. ``run_id``: the run that
-    owns ``root``; the shard stops (GenerationError) once the folder belongs to another run."""
+    owns ``root``; the shard stops (GenerationError) once the folder belongs to another run. ``slot``: the
+    worker's place among the workers, for a process whose GL context has not started yet: on a machine with
+    several NVIDIA GPUs it renders on GPU ``slot mod n`` (:mod:`datagen.egl_devices`)."""
     if threads:
         os.environ["LP_NUM_THREADS"] = str(threads)
+    if slot is not None:
+        os.environ.setdefault("DATAGEN_RENDER_SLOT", str(slot))
     t0 = time.perf_counter()
     root = Path(root)
     ctx = get_context(cfg)
@@ -728,7 +732,8 @@ class _Job:
                     if not phase:
                         continue
                     tp = time.perf_counter()
-                    jobs = (joblib.delayed(run_shard)(cfg, str(root), sh, threads, self.run_id) for sh in phase)
+                    jobs = (joblib.delayed(run_shard)(cfg, str(root), sh, threads, self.run_id, i % n_jobs)
+                            for i, sh in enumerate(phase))
                     runner = joblib.Parallel(n_jobs=n_jobs if cfg.generate.backend == "loky" else None,
                                              return_as="generator_unordered")
                     for res in runner(jobs):

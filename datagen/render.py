@@ -161,13 +161,15 @@ class _GLContext:
         self.pyrender = _import_pyrender(name)
         self.renderers: "weakref.WeakSet[Renderer]" = weakref.WeakSet()
         self.platform = None
+        self.cuda_ordinal = None          # the CUDA device EGL renders on (None: not an NVIDIA device)
         self._start()
 
     def _start(self):
         try:
             if self.name == "egl":
                 from pyrender.platforms import egl
-                device = egl.get_device_by_index(int(os.environ.get("EGL_DEVICE_ID", "0")))
+                from .egl_devices import choose_device
+                device, self.cuda_ordinal = choose_device(egl)
                 platform = egl.EGLPlatform(1, 1, device=device)
                 platform.init_context()
             else:
@@ -187,8 +189,14 @@ class _GLContext:
             raise RendererError(f"GL platform '{self.name}' cannot start ({_one_line(exc)}); "
                                 f"{self.backend.install}") from None
         self.platform = platform
-        log.info("GL context on %s: %s, %s", self.name, version.decode(errors="replace"),
-                 GL.glGetString(GL.GL_RENDERER).decode(errors="replace"))
+        renderer = GL.glGetString(GL.GL_RENDERER).decode(errors="replace")
+        log.info("GL context on %s: %s, %s%s", self.name, version.decode(errors="replace"), renderer,
+                 "" if self.cuda_ordinal is None else f" (CUDA device {self.cuda_ordinal})")
+        if self.name == "egl":
+            from .egl_devices import nvidia_gpu_present, renderer_warning
+            warning = renderer_warning(renderer, nvidia_gpu_present())
+            if warning:
+                log.warning(warning)
 
     def make_current(self):
         self.platform.make_current()
