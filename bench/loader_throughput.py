@@ -6,12 +6,16 @@ and targets (mask, 18-channel vector field), through torch's DataLoader.
 
 Prints the figures for num_workers=0 (one process) and num_workers=W (default 2): wall-clock samples/s,
 and samples per CPU-second of the loading processes (meaningful on a shared machine), and a per-stage CPU
-breakdown in the main process. The target is >= 250 samples/s per core.
+breakdown in the main process. The target is >= 250 samples/s per core. Then the trainer's own loader
+(``innovcnn.train._Loader``: batches collated in persistent workers, uint8 masks, no vector field, which the
+trainer computes on its device) against torch's default collation of full samples (with the field): samples/s
+in all and per worker, per worker CPU-second, and the bytes a batch carries from the workers to the trainer.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import sys
 import tempfile
@@ -86,6 +90,46 @@ def _stages(ds: PoseDataset, reps: int) -> dict[str, float]:
     return {k: 1e3 * v / reps for k, v in out.items()}
 
 
+def _batch_bytes(batch: dict) -> int:
+    return int(sum(v.numel() * v.element_size() for v in batch.values() if isinstance(v, torch.Tensor)))
+
+
+def _proc_cpu(pids) -> float:
+    """CPU seconds (user + system) of running processes, from /proc (Linux)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in pids:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / tick
+    return total
+
+
+def _trainer_loader_rate(ds: PoseDataset, workers: int, batch: int, samples: int) -> tuple[float, float, int]:
+    """(wall-clock samples/s, samples per worker CPU-second, bytes a batch) of the trainer's loader over
+    ``samples`` samples, after one warm-up epoch (workers started, page cache warm)."""
+    from innovcnn.train import _epoch_batches, _Loader
+    ds.with_vertex = False
+    loader = _Loader(ds, workers, pin=False)
+    nb = max(1, samples // batch)
+    for _ in loader.epoch(0, _epoch_batches(len(ds), batch, 0, 0, 0, 1)):
+        pass
+    pids = [w.pid for w in loader.dl._iterator._workers]
+    batches = []
+    e = 1
+    while len(batches) < nb:
+        batches += [(e, b) for b in _epoch_batches(len(ds), batch, 0, e, 0, 1)]
+        e += 1
+    n, nbytes = 0, 0
+    cpu0, t0 = _proc_cpu(pids), time.perf_counter()
+    for e in sorted({e for e, _ in batches[:nb]}):
+        for b in loader.epoch(e, [b for ee, b in batches[:nb] if ee == e]):
+            n += b["img"].shape[0]
+            nbytes = _batch_bytes(b)
+    wall, cpu = time.perf_counter() - t0, _proc_cpu(pids) - cpu0
+    return n / wall, n / max(cpu, 1e-9), nbytes
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, help="BOP dataset folder (default: write a synthetic one)")
@@ -136,6 +180,13 @@ def main(argv=None) -> int:
             tv = (time.process_time() - t0) / (20 * args.batch) * 1e3
             print(f"num_workers={args.workers}, with_vertex=False: {rl:7.1f} samples/s wall-clock total, "
                   f"{cl:7.1f} per worker CPU-second (batch_vector_field on this CPU: {tv:.2f} ms a sample)")
+            ds.with_vertex = True
+            full = next(iter(DataLoader(ds, batch_size=args.batch, num_workers=0)))
+            rt, ct, bt = _trainer_loader_rate(ds, args.workers, args.batch, args.samples)
+            print(f"trainer's loader (collated in {args.workers} persistent workers, uint8 mask, no field): "
+                  f"{rt:7.1f} samples/s total, {rt / args.workers:7.1f} per worker, {ct:7.1f} per worker "
+                  f"CPU-second; {bt / 1e6:.2f} MB a batch of {args.batch} against {_batch_bytes(full) / 1e6:.2f} MB "
+                  f"with torch's default collation of full samples ({_batch_bytes(full) / bt:.1f}x)")
     return 0
 
 
