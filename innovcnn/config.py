@@ -61,7 +61,7 @@ class PVNetTrainConfig:
     # BOP splits to train on instead of `splits`: [{root, split, weight}]; root left out: the generated data
     train_sources: list = field(default_factory=list)
     objects: list = field(default_factory=list)   # object ids to train; empty: every object of the pipeline
-    num_workers: int = 2
+    num_workers: int = 2               # loader processes per rank; -1: the cores per rank less one (at least 1)
     val_every: int = 5                 # epochs; 0: never. Validation reads the `val` split (never `test`)
     val_every_steps: int = 0           # also validate every this many steps (0: off)
     val_images: int = 64
@@ -182,6 +182,8 @@ def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
                 len(c.zoom.fill_jitter) != 2 or not 0 < c.zoom.fill_jitter[0] <= c.zoom.fill_jitter[1]:
             raise ConfigError(f"{where}: '{name}.zoom' needs prob in [0, 1], fill in (0, 1], shift >= 0 and "
                               f"fill_jitter [min, max] with 0 < min <= max")
+        if c.num_workers < -1:
+            raise ConfigError(f"{where}: '{name}.num_workers' must be >= 0, or -1 for the cores per rank less one")
         if c.ddp_batch not in ("global", "per_rank") or c.ddp_lr_scale not in ("none", "linear", "sqrt"):
             raise ConfigError(f"{where}: '{name}.ddp_batch' must be global or per_rank and '{name}.ddp_lr_scale' "
                               f"none, linear or sqrt, got {c.ddp_batch!r}, {c.ddp_lr_scale!r}")

@@ -262,6 +262,15 @@ def ddp_batch_rule(tc, world: int) -> tuple[int, float]:
     return tc.batch_size, {"none": 1.0, "linear": float(world), "sqrt": math.sqrt(world)}[tc.ddp_lr_scale]
 
 
+def loader_workers(num_workers: int) -> int:
+    """Loader processes for this rank: ``num_workers``, or for -1 the cores this process may use divided by
+    the ranks on this machine (``LOCAL_WORLD_SIZE``), less one for the rank itself, at least 1."""
+    if num_workers >= 0:
+        return num_workers
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1"))) - 1)
+
+
 def _barrier(world: int) -> None:
     if world > 1:
         torch.distributed.barrier()
@@ -519,7 +528,7 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     first_loss = last_loss = last_loss_t = None
     stopped = False
     total_steps = tc.max_steps or None
-    loader = _Loader(ds, tc.num_workers, pin=dev.type == "cuda")
+    loader = _Loader(ds, loader_workers(tc.num_workers), pin=dev.type == "cuda")
     if dev.type == "cuda":
         torch.backends.cudnn.benchmark = True      # fixed input sizes: let cuDNN pick its fastest kernels
     bar = tqdm(total=total_steps, initial=step, unit="step", desc=f"{kind} obj {obj_id}",

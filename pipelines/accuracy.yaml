@@ -31,7 +31,7 @@ val: {count: 200}
 test: {count: 300}
 generate: {workers: 2, scene_size: 200, shard_size: 50}
 pvnet:
-  max_steps: 9000
+  max_steps: 5000
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
@@ -41,14 +41,14 @@ pvnet:
   width: 128
   net_width: 0.5
   val_every: 0
-  val_every_steps: 1500
+  val_every_steps: 800
   val_images: 100
   num_workers: 0
   objects: [1]
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
   zoom: {prob: 0.7, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
 innov:
-  max_steps: 1200
+  max_steps: 800
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
@@ -58,7 +58,7 @@ innov:
   width: 128
   net_width: 0.5
   val_every: 0
-  val_every_steps: 300
+  val_every_steps: 200
   val_images: 64
   num_workers: 0
   objects: [1]

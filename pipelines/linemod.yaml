@@ -75,7 +75,7 @@ pvnet:
   height: 120
   width: 160
   net_width: 1.0
-  num_workers: 8
+  num_workers: -1                  # the cores per rank less one
   precision: auto
   backbone_weights: imagenet
   val_every: 10
@@ -99,7 +99,7 @@ innov:
   height: 120
   width: 160
   net_width: 1.0
-  num_workers: 8
+  num_workers: -1                  # the cores per rank less one
   precision: auto
   backbone_weights: imagenet
   val_every: 5

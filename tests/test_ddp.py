@@ -143,3 +143,14 @@ def test_cpu_device_takes_gloo_even_when_cuda_exists(monkeypatch):
     rank, world, dev = T._distributed(torch.device("cuda"))
     assert dev == torch.device("cuda", 0)                      # LOCAL_RANK 1 on a 1-GPU view: ordinal 1 % 1
     assert calls == {"set_device": torch.device("cuda", 0), "backend": "nccl"}
+
+
+def test_loader_workers_follow_the_cores_per_rank(monkeypatch):
+    monkeypatch.setattr(T.os, "sched_getaffinity", lambda pid: set(range(16)))
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    assert T.loader_workers(3) == 3 and T.loader_workers(0) == 0
+    assert T.loader_workers(-1) == 15
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
+    assert T.loader_workers(-1) == 3
+    monkeypatch.setattr(T.os, "sched_getaffinity", lambda pid: {0, 1})
+    assert T.loader_workers(-1) == 1
