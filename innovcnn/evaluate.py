@@ -33,7 +33,7 @@ from .fields import normalize_field, vector_field_torch
 from .pnp import PnPError, solve_pnp
 from .refine import network_innovation, refine
 from .train import load_checkpoint, model_from_checkpoint, resolve_device
-from .voting import ransac_voting, voting_failures
+from .voting import ransac_voting
 from .errors import InnovcnnError
 
 log = logging.getLogger(__name__)
@@ -95,9 +95,9 @@ def pose_from_field(mask: torch.Tensor, X: torch.Tensor, kpts_3d: np.ndarray, K_
                     generator: torch.Generator | None = None) -> list[dict]:
     """Voting then PnP for a batch. mask (B, H, W), X (B, 2K, H, W), K_list B x (3, 3) at the field's
     resolution. Returns B dicts {"R", "t", "kpts_2d", "reason"} (R, t None on failure)."""
-    reasons = voting_failures(mask, X)
-    kpts, cov = ransac_voting(mask, X, num_hyp=ev.ransac_hyp, max_rounds=ev.ransac_rounds,
-                              inlier_thresh=ev.inlier_thresh, generator=generator)
+    kpts, cov, info = ransac_voting(mask, X, num_hyp=ev.ransac_hyp, max_rounds=ev.ransac_rounds,
+                                    inlier_thresh=ev.inlier_thresh, generator=generator, return_info=True)
+    reasons = info["reasons"]                 # voting_failures' reasons, from the same pass over the mask
     kpts, cov = kpts.detach().cpu().double().numpy(), cov.detach().cpu().double().numpy()
     out = []
     for b in range(mask.shape[0]):
