@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from . import render
+from .lighting import sample_lighting, sample_material
 from .context import GenContext
 from .writer import Frame, Instance, mask_bbox, project_points
 
@@ -56,8 +57,8 @@ def bbox_obj(hull_pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) 
 
 def _render_instances(ctx: GenContext, rng: np.random.Generator, poses: list) -> render.RenderOutput:
     cfg = ctx.cfg.render
-    lighting = render.sample_lighting(rng, cfg.lighting, poses[0][2])
-    materials = [render.sample_material(rng, cfg.material) for _ in poses]
+    lighting = sample_lighting(rng, cfg.lighting, poses[0][2])
+    materials = [sample_material(rng, cfg.material) for _ in poses]
     return ctx.renderer.render(poses, ctx.K, lighting=lighting, materials=materials)
 
 

@@ -17,6 +17,7 @@ import pytest
 import yaml
 
 from datagen import render
+from datagen.pyrender_ext import gl_classes
 from datagen.config import LINEMOD_K, load_pipeline
 from datagen.generate import generate
 from gen_fixture import small_pipeline
@@ -30,7 +31,7 @@ def test_lights_are_bound_in_the_order_given(monkeypatch):
     import trimesh
     rend = render.Renderer(160, 120)
     rend.add_object(1, trimesh.creation.icosphere(subdivisions=2, radius=40.0))
-    _, fbo_cls = render._gl_classes()
+    _, fbo_cls, _ = gl_classes()
     seen = []
     original = fbo_cls._bind_lighting
 

@@ -408,3 +408,12 @@ def test_platform_that_cannot_start_gives_one_line_error(tmp_path):
     message = ast.literal_eval(proc.stdout.strip().splitlines()[-1])
     assert message.startswith("GL platform 'egl' cannot start") and "\n" not in message
     assert "apt-get install" in message
+
+
+def test_the_pyrender_extension_refuses_another_pyrender_version():
+    """The subclasses override pyrender 0.1.45's private API: another version is one line, not a wrong frame."""
+    import types
+    from datagen.pyrender_ext import PATCHED_PYRENDER, _check_version
+    _check_version(types.SimpleNamespace(__version__=PATCHED_PYRENDER[0]))
+    with pytest.raises(RendererError, match=r"pyrender 0\.2\.0 is installed.*pip install pyrender==0\.1\.45"):
+        _check_version(types.SimpleNamespace(__version__="0.2.0"))
