@@ -330,10 +330,58 @@ def load_pipeline(path: str | Path) -> PipelineConfig:
     return cfg
 
 
+#: the blending modes of fused images (:mod:`datagen.blend`)
+BLEND_MODES = ("none", "gaussian", "box", "motion", "poisson")
+
+
+def _int_pair(value, key: str, where: str) -> tuple[int, int]:
+    if (not isinstance(value, (list, tuple)) or len(value) != 2
+            or any(isinstance(v, bool) or not isinstance(v, int) for v in value)):
+        raise ConfigError(f"{where}: '{key}' must be a list of two integers [min, max], got {value!r}")
+    if value[0] > value[1]:
+        raise ConfigError(f"{where}: '{key}' must be [min, max] with min <= max, got {value!r}")
+    return int(value[0]), int(value[1])
+
+
+def check_fuse_config(cfg: "FuseConfig", where: str = "<config>") -> None:
+    """Validate the fusion settings (``train_fuse`` section); raises :class:`ConfigError` naming the file and
+    the key (at load time, from :func:`validate`; again where fusion starts on a config built in code)."""
+    modes = cfg.blending
+    if not isinstance(modes, (list, tuple)) or not modes:
+        raise ConfigError(f"{where}: 'train_fuse.blending' must be a non-empty list of modes from {list(BLEND_MODES)}, "
+                           f"got {modes!r}")
+    bad = [m for m in modes if m not in BLEND_MODES]
+    if bad:
+        raise ConfigError(f"{where}: 'train_fuse.blending': unknown blending mode(s) {bad}; valid modes: "
+                           f"{', '.join(BLEND_MODES)}")
+    if cfg.on_low_visibility not in ("redraw", "drop"):
+        raise ConfigError(f"{where}: 'train_fuse.on_low_visibility' must be 'redraw' or 'drop', "
+                           f"got {cfg.on_low_visibility!r}")
+    for key, v, lo, hi in (("source_min_visib_fract", cfg.source_min_visib_fract, 0.0, 1.0),
+                           ("min_visible_fraction", cfg.min_visible_fraction, 0.0, 1.0),
+                           ("max_truncation", cfg.max_truncation, 0.0, 0.999),
+                           ("brightness", cfg.brightness, 0.0, 0.999), ("contrast", cfg.contrast, 0.0, 0.999),
+                           ("hue_deg", cfg.hue_deg, 0.0, 180.0), ("noise_std", cfg.noise_std, 0.0, 255.0)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+            raise ConfigError(f"{where}: 'train_fuse.{key}' must be a number in [{lo}, {hi}], got {v!r}")
+    if isinstance(cfg.distractors, bool) or not isinstance(cfg.distractors, int) or cfg.distractors < 0:
+        raise ConfigError(f"{where}: 'train_fuse.distractors' must be an integer >= 0, got {cfg.distractors!r}")
+    lo, hi = _int_pair(cfg.instances_per_image, "train_fuse.instances_per_image", where)
+    if (lo, hi) != (0, 0) and lo < 1:
+        raise ConfigError(f"{where}: 'train_fuse.instances_per_image' must be [0, 0] (all objects once) or "
+                           f"[min, max] with 1 <= min <= max, got {cfg.instances_per_image!r}")
+    if not isinstance(cfg.source, str) or not cfg.source.strip():
+        raise ConfigError(f"{where}: 'train_fuse.source' must be 'train_render' or a BOP split folder, got {cfg.source!r}")
+    if not isinstance(cfg.source_objects, list) or any(
+            isinstance(o, bool) or not isinstance(o, int) for o in cfg.source_objects):
+        raise ConfigError(f"{where}: 'train_fuse.source_objects' must be a list of object ids, got {cfg.source_objects!r}")
+
+
 def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
     """Value checks beyond types: counts, ranges, enumerations."""
     if not cfg.objects:
         raise ConfigError(f"{where}: 'objects' must list at least one object")
+    check_fuse_config(cfg.train_fuse, where)
     ids = [o.id for o in cfg.objects]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"{where}: duplicate object id in 'objects': {ids}")

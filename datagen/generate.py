@@ -66,7 +66,7 @@ import yaml
 
 from . import bop
 from . import mesh as meshmod
-from .config import ConfigError, DatagenError, PipelineConfig, resolve_path, to_dict
+from .config import ConfigError, DatagenError, PipelineConfig, check_fuse_config, resolve_path, to_dict
 from .context import get_context, load_objects
 from .inputs import input_differences, input_digests
 from .integrity import NO_DEPTH_SPLITS, check_scene
@@ -767,7 +767,6 @@ def _preflight(cfg: PipelineConfig, ctx) -> None:
     for its ``units``)."""
     from .poses import PoseSamplingError
     if cfg.train_fuse.count:
-        from .compose import check_fuse_config
         check_fuse_config(cfg.train_fuse)
         if cfg.train_fuse.source != "train_render" and not resolve_path(cfg, cfg.train_fuse.source).is_dir():
             raise ConfigError(f"'train_fuse.source': {resolve_path(cfg, cfg.train_fuse.source)}: BOP split "

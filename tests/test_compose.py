@@ -20,7 +20,7 @@ import trimesh
 from datagen import bop, compose, context, writer
 from datagen.backgrounds import ProceduralBackgrounds
 from datagen.compose import BLEND_MODES, ComposeError, SourcePool, check_fuse_config, fuse, fused_frame
-from datagen.config import LINEMOD_K, FuseConfig, PipelineConfig, from_dict
+from datagen.config import LINEMOD_K, ConfigError, FuseConfig, PipelineConfig, from_dict
 from datagen.generate import generate, image_rng
 from datagen.poses import random_rotation_within
 from datagen.scenes import bbox_obj
@@ -137,7 +137,7 @@ def base(tmp_path_factory):
 
 
 def test_unknown_blending_mode_lists_the_valid_ones():
-    with pytest.raises(ComposeError) as e:
+    with pytest.raises(ConfigError) as e:
         check_fuse_config(FuseConfig(blending=["gaussian", "alpha"]))
     msg = str(e.value)
     assert "alpha" in msg and "train_fuse.blending" in msg and all(m in msg for m in BLEND_MODES)
@@ -150,13 +150,13 @@ def test_unknown_blending_mode_lists_the_valid_ones():
     ("max_truncation", 1.5, "max_truncation"), ("distractors", -1, "distractors"),
     ("min_visible_fraction", -0.1, "min_visible_fraction"), ("source_objects", ["a"], "source_objects")])
 def test_bad_fuse_settings_name_the_key(field, value, key):
-    with pytest.raises(ComposeError, match=key):
+    with pytest.raises(ConfigError, match=key):
         check_fuse_config(FuseConfig(**{field: value}))
 
 
 def test_unknown_blending_mode_fails_at_pool_creation(base):
     ctx, _ = base
-    with pytest.raises(ComposeError, match="valid modes: none, gaussian, box, motion, poisson"):
+    with pytest.raises(ConfigError, match="valid modes: none, gaussian, box, motion, poisson"):
         fused_frame(_with(ctx, blending=["none", "feather"]), image_rng(0, 0, "train_fuse", 0))
 
 
@@ -602,3 +602,12 @@ def test_real_bop_split_as_source(fused_dataset, tmp_path):
         for ins, inst in zip(rec.instances, frame.instances):
             assert np.allclose(ins.R_m2c, inst.R_m2c, atol=1e-12) and np.allclose(ins.t_m2c, inst.t_m2c)
             assert np.array_equal(cv2.imread(str(ins.mask_visib), cv2.IMREAD_GRAYSCALE) > 127, inst.mask_visib)
+
+
+def test_bad_fuse_settings_fail_when_the_pipeline_loads(tmp_path):
+    """The fusion settings are checked with the rest of the file, before anything is generated, naming it."""
+    from gen_fixture import small_pipeline
+    from datagen.config import load_pipeline
+    p = small_pipeline(tmp_path, fused=4, train_fuse={"blending": ["feather"]})
+    with pytest.raises(ConfigError, match=rf"{p}: 'train_fuse.blending': unknown blending mode\(s\) \['feather'\]"):
+        load_pipeline(p)
