@@ -22,6 +22,7 @@ import pytest
 import yaml
 
 from datagen import generate as genmod
+from datagen import shards as shardmod
 from datagen import writer
 from datagen.cluster import ClusterError, DEFAULT_TIMEOUT_S, ENV_TIMEOUT, connect_timeout
 from datagen.config import LINEMOD_K, load_pipeline
@@ -265,7 +266,7 @@ def test_disk_full_stops_with_clear_error_and_resumes(reference, work, monkeypat
     ref, cfg, _ = reference
     root = work / f"full_{how}"
     if how == "enospc":
-        real, n = genmod.write_frame, []
+        real, n = shardmod.write_frame, []
 
         def failing(scene, im_id, frame, q):
             n.append(im_id)
@@ -273,7 +274,7 @@ def test_disk_full_stops_with_clear_error_and_resumes(reference, work, monkeypat
                 raise OSError(errno.ENOSPC, "No space left on device", str(scene))
             return real(scene, im_id, frame, q)
 
-        monkeypatch.setattr(genmod, "write_frame", failing)
+        monkeypatch.setattr(shardmod, "write_frame", failing)      # what a shard writes its frames with
         where = r"\.001001\.tmp \(No space left on device\)"
     else:                     # the file opens, then its write fails: an OSError that names no file
         real, n = Path.write_bytes, []

@@ -1,0 +1,287 @@
+"""Shards: the units of generation work, their seeds, and what a worker does with one.
+
+Work is split into shards (``shard_size`` consecutive images of one BOP scene of ``scene_size`` images).
+A shard writes its image files into the scene's temporary folder ``<split>/.<scene>.tmp/`` and, once all are
+written, an atomic marker ``.done_<first>.json`` holding its JSON entries. When every shard of a scene is
+done the parent writes the scene JSON files and renames the folder to ``<split>/<scene>`` (see
+:mod:`datagen.generate` for resume, repair and the phases).
+
+Seeds: image ``i`` of object ``o`` in split ``s`` draws all its randomness from
+``numpy.random.default_rng([seed, o, SPLIT_CODES[s], i])`` (``o = 0`` for multi-object splits).
+Scene numbering: per-object splits (train_render) put object ``o``'s image ``i`` in scene
+``o * 1000 + i // scene_size``; multi-object splits (train_fuse, test, val) in scene ``i // scene_size``.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import bop
+from .config import PipelineConfig
+from .context import get_context
+from .integrity import NO_DEPTH_SPLITS, check_scene
+from .writer import make_scene_dirs, write_frame, write_scene_json
+from .runlock import GenerationError, check_owner
+
+__all__ = ["SPLIT_CODES", "PER_OBJECT_SPLITS", "image_rng", "frame_makers", "Shard", "ShardResult", "plan_shards",
+           "run_shard", "finalize_scene", "tmp_scene_dir", "pending_shards", "reopen_damaged_scenes"]
+
+log = logging.getLogger(__name__)
+
+SPLIT_CODES = {"train_render": 1, "train_fuse": 2, "test": 3, "val": 4}   # never renumber: they seed images
+PER_OBJECT_SPLITS = ("train_render",)
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+DISK_MARGIN = 1.05                  # the estimate of the space still needed, times this
+
+
+def image_rng(seed: int, obj_id: int, split: str, index: int) -> np.random.Generator:
+    """The generator of one image; depends on (seed, object, split, index) alone."""
+    return np.random.default_rng([int(seed), int(obj_id), SPLIT_CODES[split], int(index)])
+
+
+def frame_makers() -> dict:
+    """{split: function making one frame}; imported on first use (they pull in the renderer)."""
+    from . import compose, scenes
+    return {"train_render": scenes.rendered_frame, "test": scenes.test_frame, "val": scenes.val_frame,
+            "train_fuse": compose.fused_frame}
+
+
+def human_bytes(nbytes: float) -> str:
+    for unit, size in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if abs(nbytes) >= size:
+            return f"{nbytes / size:.2f} {unit}"
+    return f"{nbytes:.0f} B"
+
+
+@dataclass(frozen=True)
+class Shard:
+    split: str
+    obj_id: int          # 0 for multi-object splits
+    scene_id: int
+    first: int           # first local image index (seeding index) of the shard
+    count: int
+    scene_first: int     # local index of the scene's first image
+
+    @property
+    def im_ids(self) -> range:
+        return range(self.first - self.scene_first, self.first - self.scene_first + self.count)
+
+
+@dataclass
+class ShardResult:
+    """What a worker reports for one shard: bytes of image files written, seconds, and the worker process
+    (pid, its LP_NUM_THREADS, the id of its renderer or None when the shard rendered nothing)."""
+    shard: Shard
+    nbytes: int
+    seconds: float
+    pid: int
+    lp_num_threads: str | None
+    renderer_id: int | None
+
+
+def plan_shards(cfg: PipelineConfig, objects: list[int] | None = None) -> list[Shard]:
+    """Every shard of the configured splits, in a fixed order (``objects`` restricts the per-object
+    splits)."""
+    g = cfg.generate
+    oids = objects or [o.id for o in cfg.objects]
+    shards = []
+
+    def add(split, oid, n, scene_base):
+        for s0 in range(0, n, g.scene_size):
+            scene_id = scene_base + s0 // g.scene_size
+            for f in range(s0, min(s0 + g.scene_size, n), g.shard_size):
+                shards.append(Shard(split, oid, scene_id, f, min(g.shard_size, n - f, s0 + g.scene_size - f), s0))
+
+    for oid in oids:
+        add("train_render", oid, cfg.train_render.count, oid * 1000)
+    add("train_fuse", 0, cfg.train_fuse.count, 0)
+    add("test", 0, cfg.test.count, 0)
+    add("val", 0, cfg.val.count, 0)
+    return shards
+
+
+_OWNER_CHECK_S = 0.25     # a shard re-reads the run file at most this often (and before its done marker)
+
+
+def done_marker(tmp_scene: Path, first: int) -> Path:
+    return tmp_scene / f".done_{first:06d}.json"
+
+
+def tmp_scene_dir(root: Path, split: str, scene_id: int) -> Path:
+    return Path(root) / split / f".{scene_id:06d}.tmp"
+
+
+def _frame_files(scene: Path, im_id: int, frame) -> list[Path]:
+    files = [bop.rgb_path(scene, im_id)]
+    if frame.depth is not None:
+        files.append(bop.depth_path(scene, im_id))
+    for j in range(len(frame.instances)):
+        files += [bop.mask_path(scene, im_id, j), bop.mask_visib_path(scene, im_id, j)]
+    return files
+
+
+def disk_full_error(where: Path, exc: BaseException | None = None) -> GenerationError:
+    try:
+        free = f"; {human_bytes(shutil.disk_usage(where if where.exists() else where.parent).free)} free"
+    except OSError:
+        free = ""
+    what = f" ({exc.strerror})" if isinstance(exc, OSError) and exc.strerror else ""
+    return GenerationError(f"disk full while writing {where}{what}{free}: finished scenes are kept; free "
+                           f"space and run again with --resume")
+
+
+def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
+              run_id: str | None = None, slot: int | None = None) -> ShardResult:
+    """Generate and write one shard (in a worker process).
+
+    ``threads`` > 0 sets LP_NUM_THREADS before this process's GL context starts. ``run_id``: the run that
+    owns ``root``; the shard stops (GenerationError) once the folder belongs to another run. ``slot``: the
+    worker's place among the workers, for a process whose GL context has not started yet: on a machine with
+    several NVIDIA GPUs it renders on GPU ``slot mod n`` (:mod:`datagen.egl_devices`)."""
+    if threads:
+        os.environ["LP_NUM_THREADS"] = str(threads)
+    if slot is not None:
+        os.environ.setdefault("DATAGEN_RENDER_SLOT", str(slot))
+    t0 = time.perf_counter()
+    root = Path(root)
+    ctx = get_context(cfg)
+    try:
+        from .compose import DATASET_ROOT_KEY
+        ctx.cache[DATASET_ROOT_KEY] = str(root)   # the context is shared by configs differing in output only
+    except ImportError:
+        pass
+    maker = frame_makers()[shard.split]
+    tmp = tmp_scene_dir(root, shard.split, shard.scene_id)
+    entries = {}
+    nbytes = 0
+    try:
+        check_owner(root, run_id)
+        checked = time.monotonic()
+        make_scene_dirs(tmp, depth=shard.split not in NO_DEPTH_SPLITS)
+        for k, im_id in enumerate(shard.im_ids):
+            index = shard.first + k
+            rng = image_rng(cfg.seed, shard.obj_id, shard.split, index)
+            frame = maker(ctx, rng, shard.obj_id) if shard.split in PER_OBJECT_SPLITS else maker(ctx, rng)
+            if time.monotonic() - checked > _OWNER_CHECK_S:
+                check_owner(root, run_id)
+                checked = time.monotonic()
+            entries[im_id] = write_frame(tmp, im_id, frame, cfg.generate.jpeg_quality)
+            for p in _frame_files(tmp, im_id, frame):
+                try:
+                    nbytes += p.stat().st_size
+                except FileNotFoundError:
+                    raise disk_full_error(p) from None
+        check_owner(root, run_id)
+        bop.write_json_atomic(done_marker(tmp, shard.first), entries)
+    except OSError as exc:
+        if exc.errno in DISK_FULL:
+            raise disk_full_error(Path(exc.filename) if exc.filename else tmp, exc) from None
+        raise
+    rend = ctx._renderer
+    return ShardResult(shard, nbytes, time.perf_counter() - t0, os.getpid(), os.environ.get("LP_NUM_THREADS"),
+                       id(rend) if rend is not None else None)
+
+
+def finalize_scene(root: Path, split: str, scene_id: int, shards: list[Shard]) -> Path:
+    """Merge the shard markers of a scene into its JSON files and rename it into place."""
+    tmp = tmp_scene_dir(root, split, scene_id)
+    entries = {}
+    for sh in shards:
+        entries.update(bop.load_json(done_marker(tmp, sh.first), keys_to_int=True))
+    for p in tmp.rglob("*.tmp"):               # an atomic write cut short by a kill
+        if p.is_file():
+            p.unlink()
+    try:
+        write_scene_json(tmp, dict(sorted(entries.items())))
+    except OSError as exc:
+        if exc.errno in DISK_FULL:
+            raise disk_full_error(tmp, exc) from None
+        raise
+    final = Path(root) / split / f"{scene_id:06d}"
+    os.replace(tmp, final)
+    sweep_markers(final)
+    return final
+
+
+def sweep_markers(scene: Path) -> None:
+    for p in scene.glob(".done_*.json"):
+        p.unlink()
+
+
+def scene_key(sh: Shard) -> tuple[str, int]:
+    return sh.split, sh.scene_id
+
+
+def final_dir(root: Path, key: tuple[str, int]) -> Path:
+    return Path(root) / key[0] / f"{key[1]:06d}"
+
+
+def _scene_entries(scene: Path) -> dict[int, dict]:
+    """{im_id: {"gt", "camera", "info", "kpts"}} read back from a finished scene's JSON files (the shard
+    marker format)."""
+    parts = {"scene_gt.json": "gt", "scene_camera.json": "camera", "scene_gt_info.json": "info",
+             "scene_kpts.json": "kpts"}
+    data = {key: bop.load_json(scene / name, keys_to_int=True) for name, key in parts.items()}
+    return {im_id: {key: data[key][im_id] for key in parts.values()} for im_id in data["gt"]}
+
+
+def reopen_damaged_scenes(root: Path, by_scene: dict) -> dict[str, list[str]]:
+    """Check every finished scene of ``by_scene`` ({(split, scene_id): [Shard, ...]}) with
+    :func:`datagen.integrity.check_scene`; a scene with damaged or missing files goes back to its temporary
+    name with the done markers of its intact shards (rebuilt from its JSON files), so that the shards holding
+    the damaged images are made again and the scene is finalised anew. Returns {"split/scene": [problem, ...]}
+    of the scenes reopened.
+
+    Kill-safe: the markers are written inside the finished scene before it is renamed; a kill before the
+    rename leaves a finished scene that is still damaged (found again next time), one after it a temporary
+    scene with markers for its intact shards only."""
+    reopened = {}
+    for key, shards in by_scene.items():
+        final = final_dir(root, key)
+        if not final.is_dir():
+            continue
+        chk = check_scene(final, depth=key[0] not in NO_DEPTH_SPLITS, root=Path(root))
+        if chk.ok:
+            continue
+        problems = chk.problems()
+        entries = {}
+        if not chk.scene_problems:
+            try:
+                entries = _scene_entries(final)
+            except bop.BopError:
+                entries = {}
+        redo = 0
+        for sh in shards:
+            ids = set(sh.im_ids)
+            if ids <= set(entries) and not ids & set(chk.images):
+                bop.write_json_atomic(done_marker(final, sh.first), {i: entries[i] for i in sh.im_ids})
+            else:
+                redo += sh.count
+        tmp = tmp_scene_dir(root, *key)
+        if tmp.exists():                    # a stray temporary copy (an orphaned worker's): the scene wins
+            shutil.rmtree(tmp)
+        os.replace(final, tmp)
+        log.warning("%s: %d damaged or missing file(s) (%s%s); making its %d image(s) in the affected shards "
+                    "again", final, len(problems), problems[0], ", ..." if len(problems) > 1 else "", redo)
+        reopened[f"{key[0]}/{key[1]:06d}"] = problems
+    return reopened
+
+
+def pending_shards(root: Path, shards: list[Shard]) -> list[Shard]:
+    """Shards not yet done: their scene is not finished and their marker is absent."""
+    todo = []
+    for sh in shards:
+        if final_dir(root, scene_key(sh)).is_dir():
+            continue
+        if done_marker(tmp_scene_dir(root, sh.split, sh.scene_id), sh.first).is_file():
+            continue
+        todo.append(sh)
+    return todo
