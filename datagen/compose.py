@@ -55,8 +55,8 @@ from .config import BLEND_MODES, FuseConfig, check_fuse_config
 from .fusion_source import (DATASET_ROOT_KEY, ComposeError, SourceInstance, SourcePool, dataset_root, get_pool,
                             source_split_dir)
 from .placement import Placement, paste_order, place_cutout, visible_fractions
-from .scenes import bbox_obj
-from .writer import Frame, Instance, project_points
+from .frame import Frame, Instance
+from .geometry import bbox_obj, project_points
 
 log = logging.getLogger(__name__)
 
@@ -196,7 +196,7 @@ def fused_frame(ctx, rng: np.random.Generator) -> Frame:
 
     Args: ctx: the process's :class:`datagen.context.GenContext`; rng: the image's generator (every draw
     comes from it, so the frame depends on the seed and the source split alone).
-    Returns: a :class:`datagen.writer.Frame`: rgb (H, W, 3) uint8 RGB, K = ctx.K (3, 3) px, depth None, and
+    Returns: a :class:`datagen.frame.Frame`: rgb (H, W, 3) uint8 RGB, K = ctx.K (3, 3) px, depth None, and
     the annotated instances sorted by object id, each with its new pose (R_m2c (3, 3), t_m2c (3,) mm), full
     mask (H, W) bool (its warped cut-out within the image), visible mask (the full mask minus the full masks
     of every instance, distractors included, pasted over it), kpts_2d (K, 2) px and bbox_obj [x, y, w, h].

@@ -20,7 +20,7 @@ import numpy as np
 from . import bop
 from .backgrounds import image_size_from_header
 from .config import DatagenError, check_fuse_config, resolve_path
-from .writer import project_points
+from .geometry import project_points
 
 log = logging.getLogger(__name__)
 

@@ -23,7 +23,7 @@ import numpy as np
 from . import bop
 from .config import DatagenError
 from .integrity import NO_DEPTH_SPLITS, check_scene
-from .writer import project_points
+from .geometry import project_points
 
 log = logging.getLogger(__name__)
 

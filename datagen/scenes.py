@@ -3,7 +3,7 @@
 like test, from its own seeds, over the val backgrounds).
 
 Each function takes the process context, a ``numpy.random.Generator`` seeded from (seed, object, split,
-index) alone, and returns a :class:`datagen.writer.Frame`.
+index) alone, and returns a :class:`datagen.frame.Frame`.
 """
 
 from __future__ import annotations
@@ -14,9 +14,10 @@ import numpy as np
 from . import render
 from .lighting import sample_lighting, sample_material
 from .context import GenContext
-from .writer import Frame, Instance, mask_bbox, project_points
+from .frame import Frame, Instance
+from .geometry import bbox_obj, mask_bbox, project_points
 
-__all__ = ["rendered_frame", "test_frame", "val_frame", "blend_over", "bbox_obj"]
+__all__ = ["rendered_frame", "test_frame", "val_frame", "blend_over"]
 
 
 def blend_over(fg: np.ndarray, mask: np.ndarray, bg: np.ndarray, sigma_px: float,
@@ -45,14 +46,6 @@ def blend_over(fg: np.ndarray, mask: np.ndarray, bg: np.ndarray, sigma_px: float
     np.copyto(crop, fcrop, where=m[..., None])
     crop[rim] = mixed
     return out
-
-
-def bbox_obj(hull_pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> list:
-    """[x, y, w, h] of the whole projected object (integer pixel bounds, may leave the image)."""
-    uv = project_points(hull_pts, R, t, K)
-    x0, y0 = np.floor(uv.min(0) + 0.5).astype(int)
-    x1, y1 = np.floor(uv.max(0) + 0.5).astype(int)
-    return [int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)]
 
 
 def _render_instances(ctx: GenContext, rng: np.random.Generator, poses: list) -> render.RenderOutput:

@@ -6,47 +6,19 @@ returns the JSON entries; :func:`write_scene_json` writes a scene's (or shard's)
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from . import bop
+from .frame import Frame, Instance
+from .geometry import mask_bbox
 from .png import encode_png
 
-__all__ = ["Instance", "Frame", "write_frame", "write_scene_json", "gt_info_entry", "project_points",
-           "SCENE_JSON", "mask_bbox"]
+__all__ = ["write_frame", "write_scene_json", "gt_info_entry", "make_scene_dirs", "SCENE_JSON"]
 
 SCENE_JSON = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_kpts.json")
-
-
-@dataclass
-class Instance:
-    """One annotated instance. Masks (H, W) bool; R_m2c (3, 3); t_m2c (3,) mm; kpts_2d (K, 2) px."""
-    obj_id: int
-    R_m2c: np.ndarray
-    t_m2c: np.ndarray
-    mask: np.ndarray
-    mask_visib: np.ndarray
-    kpts_2d: np.ndarray
-    bbox_obj: list                     # [x, y, w, h] of the whole projected object (may leave the image)
-
-
-@dataclass
-class Frame:
-    """One image: rgb (H, W, 3) uint8 RGB, depth (H, W) float32 mm (0: none) or None, K (3, 3)."""
-    rgb: np.ndarray
-    K: np.ndarray
-    instances: list = field(default_factory=list)
-    depth: np.ndarray | None = None
-
-
-def project_points(pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pinhole projection (no distortion), as cv2.projectPoints. pts (N, 3) mm -> (N, 2) px."""
-    cam = pts @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
-    uvw = cam @ np.asarray(K, np.float64).T
-    return uvw[:, :2] / uvw[:, 2:3]
 
 
 def _write_file(path: Path, data: bytes) -> None:
@@ -57,15 +29,6 @@ def _write_file(path: Path, data: bytes) -> None:
         if exc.filename is None:
             raise OSError(exc.errno, exc.strerror, str(path)) from exc
         raise
-
-
-def mask_bbox(mask: np.ndarray) -> list:
-    """[x, y, w, h] of the set pixels of ``mask`` (H, W) bool; [-1, -1, -1, -1] when none is set."""
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    if cols.size == 0:
-        return [-1, -1, -1, -1]
-    x0, y0 = int(cols[0]), int(rows[0])
-    return [x0, y0, int(cols[-1]) - x0 + 1, int(rows[-1]) - y0 + 1]
 
 
 def gt_info_entry(inst: Instance, depth: np.ndarray | None) -> dict:

@@ -31,6 +31,7 @@ import torch
 from torch.utils.data import Dataset
 
 from datagen.bop import BopError, iter_split, load_keypoints
+from datagen.geometry import project_points
 from datagen.targets import vector_field
 from innovcnn.augment import AugmentConfig, augment as augment_sample, sample_zoom_affine
 from innovcnn.fields import vector_field_torch as batch_vector_field  # the loader's name for it
@@ -38,7 +39,7 @@ from .errors import InnovcnnError
 
 __all__ = ["DatasetError", "PoseDataset", "IMAGENET_MEAN", "IMAGENET_STD", "batch_vector_field", "normalize_image",
            "jpeg_reduction",
-           "project_points", "read_image", "read_mask", "worker_init_fn"]
+           "read_image", "read_mask", "worker_init_fn"]
 
 log = logging.getLogger(__name__)
 
@@ -53,14 +54,6 @@ _JPEG_SUFFIXES = (".jpg", ".jpeg")
 
 class DatasetError(InnovcnnError):
     """The dataset cannot serve the request (missing split, object, file; inconsistent keypoints)."""
-
-
-def project_points(pts_3d: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pinhole projection, no distortion (as ``cv2.projectPoints``): pts_3d (N, 3) mm in the model frame,
-    R_m2c (3, 3), t_m2c (3,) mm, K (3, 3) -> (N, 2) pixels."""
-    pc = np.asarray(pts_3d, np.float64) @ np.asarray(R_m2c, np.float64).T + np.asarray(t_m2c, np.float64)
-    uv = pc @ np.asarray(K, np.float64).T
-    return uv[:, :2] / uv[:, 2:3]
 
 
 def _read_bytes(path: str, what: str) -> np.ndarray:

@@ -14,6 +14,8 @@ from typing import Any, Mapping, Optional, Union
 
 import numpy as np
 
+from datagen.geometry import project_points
+
 from .errors import InnovcnnError
 from scipy.spatial import cKDTree
 
@@ -92,11 +94,8 @@ def proj(R_est, t_est, R_gt, t_gt, K, pts) -> float:
     if not _finite(R_est, t_est):
         return math.inf
 
-    def project(R, t):
-        uv = _transform(pts, R, t) @ K.T
-        return uv[:, :2] / uv[:, 2:3]
-
-    return float(np.linalg.norm(project(R_est, t_est) - project(R_gt, t_gt), axis=1).mean())
+    return float(np.linalg.norm(project_points(pts, R_est, t_est, K) - project_points(pts, R_gt, t_gt, K),
+                                axis=1).mean())
 
 
 def add_s_auto(R_est, t_est, R_gt, t_gt, pts, symmetric: bool) -> float:

@@ -23,6 +23,9 @@ from typing import Optional
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from datagen.geometry import project_points
 
 from .errors import InnovcnnError
 
@@ -36,22 +39,6 @@ MIN_POINTS = 4
 
 class PnPError(InnovcnnError):
     """No pose can be computed (too few usable keypoints, or the solver failed); score as a failure."""
-
-
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix of the rotation vector w (3,), radians."""
-    theta = float(np.linalg.norm(w))
-    wx = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-8:
-        return np.eye(3) + wx + 0.5 * wx @ wx
-    return np.eye(3) + np.sin(theta) / theta * wx + (1.0 - np.cos(theta)) / theta**2 * wx @ wx
-
-
-def _project(R: np.ndarray, t: np.ndarray, X: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(N, 3) model points -> (N, 2) pixels."""
-    x = X @ R.T + t
-    uv = x @ K.T
-    return uv[:, :2] / uv[:, 2:3]
 
 
 def _usable(kpts_3d, kpts_2d, cov):
@@ -147,7 +134,7 @@ def _lm(X, x, K, C, R0, t0):
     W = None if C is None else _whitening(C)
 
     def residuals(p: np.ndarray) -> np.ndarray:
-        r = _project(_rodrigues(p[:3]) @ R0, p[3:], X, K) - x  # (N, 2) px
+        r = project_points(X, Rotation.from_rotvec(p[:3]).as_matrix() @ R0, p[3:], K) - x  # (N, 2) px
         if W is not None:
             r = np.einsum("nij,nj->ni", W, r)
         return r.ravel()
@@ -158,4 +145,4 @@ def _lm(X, x, K, C, R0, t0):
     if not np.isfinite(res.x).all() or 2.0 * res.cost > cost0:
         log.debug("LM did not improve on EPnP (cost %.3g -> %.3g); keeping EPnP", cost0, 2.0 * res.cost)
         return R0, t0
-    return _rodrigues(res.x[:3]) @ R0, res.x[3:].copy()
+    return Rotation.from_rotvec(res.x[:3]).as_matrix() @ R0, res.x[3:].copy()

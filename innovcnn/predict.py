@@ -145,7 +145,7 @@ def draw_prediction(image: np.ndarray, K: np.ndarray, estimates: list, objects: 
     """BGR overlay at the image's own resolution: each estimate's projected 3D box (blue) and voted
     keypoints (crosses)."""
     from datagen.inspection import box_corners, draw_box
-    from datagen.writer import project_points
+    from datagen.geometry import project_points
     img = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
     lw = max(1, round(img.shape[0] / 240))
     for e in estimates:

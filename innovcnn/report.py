@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from datagen.inspection import box_corners, draw_box
-from datagen.writer import project_points
+from datagen.geometry import project_points
 
 log = logging.getLogger(__name__)
 

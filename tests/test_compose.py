@@ -23,7 +23,8 @@ from datagen.compose import BLEND_MODES, ComposeError, SourcePool, check_fuse_co
 from datagen.config import LINEMOD_K, ConfigError, FuseConfig, PipelineConfig, from_dict
 from datagen.generate import generate, image_rng
 from datagen.poses import random_rotation_within
-from datagen.scenes import bbox_obj
+from datagen.frame import Frame, Instance
+from datagen.geometry import bbox_obj, project_points
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = sorted((ROOT / "assets" / "objects").glob("demo_0*.obj"))[:3]
@@ -95,10 +96,10 @@ def _write_split(split_dir: Path, images: list, K: np.ndarray = K_REAL, seed: in
             u, v = (K @ t)[:2] / t[2]
             full = _disc(u, v, r)
             vis = full & (np.arange(640)[None, :] >= u - r + 2 * r * (1 - visib))
-            objs.append(writer.Instance(obj_id=oid, R_m2c=R, t_m2c=t, mask=full, mask_visib=vis,
+            objs.append(Instance(obj_id=oid, R_m2c=R, t_m2c=t, mask=full, mask_visib=vis,
                                         kpts_2d=np.zeros((9, 2)),
                                         bbox_obj=[int(u - r), int(v - r), int(2 * r + 1), int(2 * r + 1)]))
-        entries[im_id] = writer.write_frame(scene, im_id, writer.Frame(rgb=rgb, K=K, instances=objs))
+        entries[im_id] = writer.write_frame(scene, im_id, Frame(rgb=rgb, K=K, instances=objs))
     writer.write_scene_json(scene, entries)
     if not info:
         (scene / "scene_gt_info.json").unlink()
@@ -252,7 +253,7 @@ def test_homography_and_new_pose_are_exact(base):
             rvec, _ = cv2.Rodrigues(p.R_m2c)
             origin, _ = cv2.projectPoints(np.zeros((1, 3)), rvec, p.t_m2c, K_LM, None)
             assert np.allclose(origin.reshape(2), uv, atol=1e-6)
-            ps = writer.project_points(pts, src.R_m2c, src.t_m2c, src.K)
+            ps = project_points(pts, src.R_m2c, src.t_m2c, src.K)
             q = np.c_[ps, np.ones(len(ps))] @ p.H.T
             pn, _ = cv2.projectPoints(pts, rvec, p.t_m2c, K_LM, None)
             assert np.allclose(q[:, :2] / q[:, 2:], pn.reshape(-1, 2), atol=1e-6)
@@ -561,11 +562,11 @@ def _render_real_split(ctx, split_dir: Path, distractor_mesh) -> None:
         out = rend.render(poses, K_REAL)
         bg = cv2.resize(rng.integers(0, 256, (6, 8, 3), dtype=np.uint8), (640, 480))
         rgb = np.where(out.masks_visib.any(0)[..., None], out.color, bg)
-        insts = [writer.Instance(obj_id=oid, R_m2c=R, t_m2c=t, mask=out.masks[j], mask_visib=out.masks_visib[j],
+        insts = [Instance(obj_id=oid, R_m2c=R, t_m2c=t, mask=out.masks[j], mask_visib=out.masks_visib[j],
                                  kpts_2d=np.zeros((9, 2)),
                                  bbox_obj=bbox_obj(ctx.hull[oid] if oid in ctx.hull else hull4, R, t, K_REAL))
                  for j, (oid, R, t) in enumerate(poses)]
-        entries[im_id] = writer.write_frame(scene, im_id, writer.Frame(rgb=rgb, K=K_REAL, instances=insts,
+        entries[im_id] = writer.write_frame(scene, im_id, Frame(rgb=rgb, K=K_REAL, instances=insts,
                                                                        depth=out.depth))
     writer.write_scene_json(scene, entries)
 

@@ -21,7 +21,6 @@ from pathlib import Path
 import pytest
 import yaml
 
-from datagen import generate as genmod
 from datagen import shards as shardmod
 from datagen import writer
 from datagen.cluster import ClusterError, DEFAULT_TIMEOUT_S, ENV_TIMEOUT, connect_timeout

@@ -16,7 +16,7 @@ from datagen.bop import load_json
 from datagen.config import ConfigError, load_pipeline
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.config import PVNetTrainConfig, load_sections
-from innovcnn.data import DatasetError, PoseDataset
+from innovcnn.data import PoseDataset
 from innovcnn.evaluate import EvaluationError, read_image_list, target_indices
 from innovcnn.sources import MixedDataset, parse_train_sources, training_sources
 from innovcnn.train import _epoch_batches, load_checkpoint, train

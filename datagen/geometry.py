@@ -1,0 +1,37 @@
+"""Pinhole geometry shared by generation and evaluation: projection (as ``cv2.projectPoints``, no distortion),
+the image box of a projected object and of a mask.
+
+Pixel convention (DESIGN.md): pixel (col i, row j) is centred at integer coordinates (i, j).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["project_points", "bbox_obj", "mask_bbox"]
+
+
+def project_points(pts_3d: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pinhole projection, no distortion (as ``cv2.projectPoints``): pts_3d (N, 3) mm in the model frame,
+    R_m2c (3, 3), t_m2c (3,) mm, K (3, 3) -> (N, 2) pixels (float64)."""
+    pc = np.asarray(pts_3d, np.float64) @ np.asarray(R_m2c, np.float64).T + np.asarray(t_m2c, np.float64).reshape(1, 3)
+    uv = pc @ np.asarray(K, np.float64).T
+    return uv[:, :2] / uv[:, 2:3]
+
+
+def bbox_obj(hull_pts: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> list:
+    """[x, y, w, h] of the whole projected object (integer pixel bounds, may leave the image); ``hull_pts``
+    (M, 3) mm bound its silhouette (its convex hull's vertices)."""
+    uv = project_points(hull_pts, R, t, K)
+    x0, y0 = np.floor(uv.min(0) + 0.5).astype(int)
+    x1, y1 = np.floor(uv.max(0) + 0.5).astype(int)
+    return [int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)]
+
+
+def mask_bbox(mask: np.ndarray) -> list:
+    """[x, y, w, h] of the set pixels of ``mask`` (H, W) bool; [-1, -1, -1, -1] when none is set."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if cols.size == 0:
+        return [-1, -1, -1, -1]
+    x0, y0 = int(cols[0]), int(rows[0])
+    return [x0, y0, int(cols[-1]) - x0 + 1, int(rows[-1]) - y0 + 1]
