@@ -25,7 +25,8 @@ from typing import Callable
 import numpy as np
 from PIL import Image
 
-from .mesh import atomic_write_bytes, diameter
+from .files import atomic_write_bytes
+from .mesh import diameter
 
 __all__ = ["DemoObject", "DemoGeometry", "DEMO_OBJECTS", "build_object", "make_texture", "write_textured_obj",
            "make_demo_assets", "grid_surface", "TEXTURE_SIZE"]
@@ -362,11 +363,11 @@ def write_textured_obj(path: str | Path, geom: DemoGeometry, name: str) -> list[
     mtl, png = path.with_suffix(".mtl"), path.with_suffix(".png")
     buf = io.BytesIO()
     Image.fromarray(geom.texture, "RGB").save(buf, format="PNG", optimize=True)
-    atomic_write_bytes(png, buf.getvalue())
+    atomic_write_bytes(png, buf.getvalue(), unique=True)
     atomic_write_bytes(mtl, (f"# {name}: datagen demo object material (opaque)\nnewmtl {name}\n"
                         "Ka 1.000000 1.000000 1.000000\nKd 1.000000 1.000000 1.000000\n"
                         "Ks 0.150000 0.150000 0.150000\nNs 20.000000\nd 1.000000\nillum 2\n"
-                        f"map_Kd {png.name}\n").encode())
+                        f"map_Kd {png.name}\n").encode(), unique=True)
     lines = [f"# {name}: datagen demo object, millimetres, origin at the bounding-box centre",
              f"# {len(geom.vertices)} vertices, {len(geom.faces)} faces", f"mtllib {mtl.name}", f"o {name}"]
     lines += [f"v {x:.4f} {y:.4f} {z:.4f}" for x, y, z in geom.vertices]
@@ -374,7 +375,7 @@ def write_textured_obj(path: str | Path, geom: DemoGeometry, name: str) -> list[
     lines.append(f"usemtl {name}")
     f1, t1 = geom.faces + 1, geom.faces_uv + 1
     lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(f1.tolist(), t1.tolist())]
-    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode(), unique=True)
     return [path, mtl, png]
 
 
@@ -425,7 +426,7 @@ def make_demo_assets(out_dir: str | Path = _DEFAULT_OUT) -> list[Path]:
                      "faces": len(geom.faces), "vertices": len(geom.vertices),
                      "diameter": diameter(geom.vertices), "size": size})
         log.info("%s: %d faces, diameter %.2f mm", path, len(geom.faces), rows[-1]["diameter"])
-    atomic_write_bytes(out_dir / "README.md", _readme(rows).encode())
+    atomic_write_bytes(out_dir / "README.md", _readme(rows).encode(), unique=True)
     return objs
 
 

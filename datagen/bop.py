@@ -15,13 +15,13 @@ JSON is written with sorted integer keys so that identical content gives identic
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .config import DatagenError
+from .files import atomic_write_text
 
 __all__ = [
     "BopError", "scene_dir", "rgb_path", "depth_path", "mask_path", "mask_visib_path", "dump_json",
@@ -109,11 +109,7 @@ def dump_json(obj) -> str:
 
 def write_json_atomic(path: str | Path, obj) -> None:
     """Write JSON to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(dump_json(obj))
-    os.replace(tmp, path)
+    atomic_write_text(path, dump_json(obj))
 
 
 def load_json(path: str | Path, keys_to_int: bool = False):

@@ -7,7 +7,6 @@ datagen dataset, only what datagen writes).
 from __future__ import annotations
 
 import logging
-import os
 import shutil
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from . import bop
 from . import mesh as meshmod
 from .config import PipelineConfig, to_dict
 from .context import load_objects
+from .files import atomic_write_text
 from .inputs import input_differences, input_digests
 from .runlock import RUN_FILE, GenerationError
 from .shards import SPLIT_CODES
@@ -194,9 +194,7 @@ def write_dataset_files(cfg: PipelineConfig, out: Path, inputs: dict | None = No
     meta = {"config": resolved_config(cfg), "seed": cfg.seed, "versions": _versions(),
             "objects": {o.id: o.name or Path(o.mesh).stem for o in cfg.objects},
             "inputs": input_digests(cfg) if inputs is None else inputs}
-    tmp = out / "dataset.yaml.tmp"
-    tmp.write_text(yaml.safe_dump(meta, sort_keys=True))
-    os.replace(tmp, out / "dataset.yaml")
+    atomic_write_text(out / "dataset.yaml", yaml.safe_dump(meta, sort_keys=True))
     meshes = load_objects(cfg)
     info, kps = {}, {}
     for o in cfg.objects:

@@ -14,7 +14,6 @@ The report lists each problem in ``problems``; the command exits 1 when there is
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
 import cv2
@@ -22,6 +21,7 @@ import numpy as np
 
 from . import bop
 from .config import DatagenError
+from .files import atomic_write_bytes
 from .integrity import NO_DEPTH_SPLITS, check_scene
 from .geometry import project_points
 
@@ -267,6 +267,4 @@ def write_contact_sheet(records: list, info: dict, kpts: dict, path: Path, sampl
     ok, buf = cv2.imencode(".png", np.concatenate(rows, axis=0))
     if not ok:
         raise InspectError(f"{path}: PNG encoding of the contact sheet failed")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, buf.tobytes())

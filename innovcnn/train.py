@@ -16,6 +16,7 @@ the predicted innovation, detached (``update: predicted``) or with the true grad
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import logging
 import math
@@ -29,6 +30,7 @@ import yaml
 from tqdm import tqdm
 
 from datagen.config import to_dict
+from datagen.files import atomic_write_bytes
 
 from .config import EvaluateConfig, InnovTrainConfig, PVNetTrainConfig, learning_rate
 from .data import DatasetError, PoseDataset
@@ -113,9 +115,9 @@ def save_checkpoint(path: Path, model: torch.nn.Module, optimizer, meta: dict, s
            "optimizer": optimizer.state_dict() if optimizer is not None else {}, "meta": meta}
     if scaler is not None:
         obj["scaler"] = scaler.state_dict()
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_checkpoint(path: str | Path, kind: str | None = None, map_location="cpu") -> dict:
