@@ -72,6 +72,28 @@ class KeypointConfig:
     include_center: bool = True
 
 
+def _number(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def check_range(value, key: str, lo: float = -math.inf, hi: float = math.inf, strict_lo: bool = False,
+                integer: bool = False, where: str | None = None, error: type = None) -> tuple[float, float]:
+    """``value`` as a (min, max) pair of floats after checking it is a list of two finite numbers with
+    lo <= min (lo < min with ``strict_lo``) <= max <= hi, whole numbers with ``integer``; otherwise raises
+    ``error`` (default :class:`ConfigError`) naming ``key`` (and the file ``where``). The one range check of
+    the pipeline's [min, max] settings."""
+    ok = isinstance(value, (list, tuple)) and len(value) == 2 and all(_number(v) for v in value)
+    if ok:
+        a, b = value
+        ok = (a > lo if strict_lo else a >= lo) and a <= b <= hi and (not integer or (int(a) == a and int(b) == b))
+    if not ok:
+        bound = f"{lo:g} < min" if strict_lo else f"{lo:g} <= min"
+        kind = " of whole numbers" if integer else ""
+        raise (error or ConfigError)(f"{where + ': ' if where else ''}'{key}' must be [min, max]{kind} with "
+                                     f"{bound} <= max <= {hi:g}, got {value!r}")
+    return float(value[0]), float(value[1])
+
+
 @dataclass
 class LightingConfig:
     ambient: list = field(default_factory=lambda: [0.15, 0.5])           # range, 0..1
@@ -81,12 +103,27 @@ class LightingConfig:
     temperature_k: list = field(default_factory=lambda: [3000.0, 9000.0])
     point_fraction: float = 0.5                                          # chance a light is a point light
 
+    def __post_init__(self):           # checked when built (from a file: naming it), not per image
+        check_range(self.ambient, "render.lighting.ambient", 0.0, 1.0, error=ValueError)
+        check_range(self.num_lights, "render.lighting.num_lights", 0, 4, integer=True,   # pyrender: 4 of a kind
+                    error=ValueError)
+        check_range(self.intensity, "render.lighting.intensity", 0.0, error=ValueError)
+        check_range(self.point_intensity, "render.lighting.point_intensity", 0.0, error=ValueError)
+        check_range(self.temperature_k, "render.lighting.temperature_k", 1000.0, 40000.0, error=ValueError)
+        if not _number(self.point_fraction) or not 0.0 <= self.point_fraction <= 1.0:
+            raise ValueError(f"'render.lighting.point_fraction' must be in [0, 1], got {self.point_fraction!r}")
+
 
 @dataclass
 class MaterialConfig:
     metallic: list = field(default_factory=lambda: [0.0, 0.2])
     roughness: list = field(default_factory=lambda: [0.4, 1.0])
     color_gain: list = field(default_factory=lambda: [0.8, 1.2])        # multiplies base colour
+
+    def __post_init__(self):
+        check_range(self.metallic, "render.material.metallic", 0.0, 1.0, error=ValueError)
+        check_range(self.roughness, "render.material.roughness", 0.0, 1.0, error=ValueError)
+        check_range(self.color_gain, "render.material.color_gain", 0.0, error=ValueError)
 
 
 @dataclass
@@ -257,7 +294,9 @@ def from_dict(cls: type, data: dict, where: str = "<config>", prefix: str = ""):
     except ValueError as exc:        # a section's own value check (__post_init__): name the file and the key
         msg = str(exc)
         section = prefix.rstrip(".")
-        if section and msg.startswith(section.rsplit(".", 1)[-1] + "."):
+        if section and (msg.startswith(section + ".") or msg.startswith(f"'{section}.")):
+            pass                          # the message names the whole key
+        elif section and msg.startswith(section.rsplit(".", 1)[-1] + "."):
             msg = section.rsplit(".", 1)[0] + "." + msg if "." in section else msg
         elif section:
             msg = f"{section}: {msg}"
@@ -334,15 +373,6 @@ def load_pipeline(path: str | Path) -> PipelineConfig:
 BLEND_MODES = ("none", "gaussian", "box", "motion", "poisson")
 
 
-def _int_pair(value, key: str, where: str) -> tuple[int, int]:
-    if (not isinstance(value, (list, tuple)) or len(value) != 2
-            or any(isinstance(v, bool) or not isinstance(v, int) for v in value)):
-        raise ConfigError(f"{where}: '{key}' must be a list of two integers [min, max], got {value!r}")
-    if value[0] > value[1]:
-        raise ConfigError(f"{where}: '{key}' must be [min, max] with min <= max, got {value!r}")
-    return int(value[0]), int(value[1])
-
-
 def check_fuse_config(cfg: "FuseConfig", where: str = "<config>") -> None:
     """Validate the fusion settings (``train_fuse`` section); raises :class:`ConfigError` naming the file and
     the key (at load time, from :func:`validate`; again where fusion starts on a config built in code)."""
@@ -366,7 +396,7 @@ def check_fuse_config(cfg: "FuseConfig", where: str = "<config>") -> None:
             raise ConfigError(f"{where}: 'train_fuse.{key}' must be a number in [{lo}, {hi}], got {v!r}")
     if isinstance(cfg.distractors, bool) or not isinstance(cfg.distractors, int) or cfg.distractors < 0:
         raise ConfigError(f"{where}: 'train_fuse.distractors' must be an integer >= 0, got {cfg.distractors!r}")
-    lo, hi = _int_pair(cfg.instances_per_image, "train_fuse.instances_per_image", where)
+    lo, hi = check_range(cfg.instances_per_image, "train_fuse.instances_per_image", integer=True, where=where)
     if (lo, hi) != (0, 0) and lo < 1:
         raise ConfigError(f"{where}: 'train_fuse.instances_per_image' must be [0, 0] (all objects once) or "
                            f"[min, max] with 1 <= min <= max, got {cfg.instances_per_image!r}")
@@ -430,10 +460,6 @@ def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
                           f"render some images or name another 'train_fuse.source'")
 
 
-def _number(v) -> bool:
-    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-
-
 def _check_K(K, where: str) -> None:
     if (not isinstance(K, list) or len(K) != 3 or any(not isinstance(r, list) or len(r) != 3 for r in K)
             or not all(_number(v) for r in K for v in r)):
@@ -445,21 +471,11 @@ def _check_K(K, where: str) -> None:
         raise ConfigError(f"{where}: 'camera.K' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K}")
 
 
-def _pair(value, key: str, where: str, lo: float, hi: float, strict_lo: bool = False) -> None:
-    ok = isinstance(value, list) and len(value) == 2 and all(_number(v) for v in value)
-    if ok:
-        a, b = value
-        ok = (a > lo if strict_lo else a >= lo) and a <= b <= hi
-    if not ok:
-        bound = f"{lo:g} < min" if strict_lo else f"{lo:g} <= min"
-        raise ConfigError(f"{where}: '{key}' must be [min, max] with {bound} <= max <= {hi:g}, got {value!r}")
-
-
 def _check_poses(p: PoseConfig, where: str) -> None:
     """The pose sampler's settings (datagen.poses checks them again when it builds the sampler)."""
-    _pair(p.distance_mm, "poses.distance_mm", where, 0.0, math.inf, strict_lo=True)
-    _pair(p.elevation_deg, "poses.elevation_deg", where, -90.0, 90.0)
-    _pair(p.inplane_deg, "poses.inplane_deg", where, -math.inf, math.inf)
+    check_range(p.distance_mm, "poses.distance_mm", 0.0, strict_lo=True, where=where)
+    check_range(p.elevation_deg, "poses.elevation_deg", -90.0, 90.0, where=where)
+    check_range(p.inplane_deg, "poses.inplane_deg", where=where)
     w = p.center_window
     if (not isinstance(w, list) or len(w) != 4 or not all(_number(v) for v in w)
             or not (0 <= w[0] <= w[2] <= 1 and 0 <= w[1] <= w[3] <= 1)):
@@ -479,19 +495,7 @@ def _check_render(r: RenderConfig, where: str) -> None:
         raise ConfigError(f"{where}: 'render.edge_blend_px' must be >= 0, got {r.edge_blend_px}")
     if r.recreate_every is not None and r.recreate_every < 0:
         raise ConfigError(f"{where}: 'render.recreate_every' must be >= 0, got {r.recreate_every}")
-    L, M = r.lighting, r.material
-    _pair(L.ambient, "render.lighting.ambient", where, 0.0, 1.0)
-    _pair(L.num_lights, "render.lighting.num_lights", where, 0, 4)   # pyrender: 4 lights of a kind
-    if any(int(v) != v for v in L.num_lights):
-        raise ConfigError(f"{where}: 'render.lighting.num_lights' must be two integers, got {L.num_lights!r}")
-    _pair(L.intensity, "render.lighting.intensity", where, 0.0, math.inf)
-    _pair(L.point_intensity, "render.lighting.point_intensity", where, 0.0, math.inf)
-    _pair(L.temperature_k, "render.lighting.temperature_k", where, 1000.0, 40000.0)
-    if not 0.0 <= L.point_fraction <= 1.0:
-        raise ConfigError(f"{where}: 'render.lighting.point_fraction' must be in [0, 1], got {L.point_fraction}")
-    _pair(M.metallic, "render.material.metallic", where, 0.0, 1.0)
-    _pair(M.roughness, "render.material.roughness", where, 0.0, 1.0)
-    _pair(M.color_gain, "render.material.color_gain", where, 0.0, math.inf)
+    # the lighting and material ranges: checked when their configs are built (LightingConfig, MaterialConfig)
 
 
 def scene_count(n_images: int, scene_size: int) -> int:

@@ -94,14 +94,8 @@ def default_lighting() -> Lighting:
     return Lighting(ambient=0.35, lights=[Light("directional", 2.5, direction=np.array([0.3, 0.4, 1.0]))])
 
 
-def _range(cfg_range, key: str, lo_bound: float = 0.0) -> tuple:
-    try:
-        lo, hi = (float(v) for v in cfg_range)
-    except (TypeError, ValueError):
-        raise ValueError(f"render.{key} must be a [min, max] pair, got {cfg_range!r}") from None
-    if not (np.isfinite(lo) and np.isfinite(hi) and lo_bound <= lo <= hi):
-        raise ValueError(f"render.{key} must be [min, max] with {lo_bound:g} <= min <= max, got {cfg_range!r}")
-    return lo, hi
+def _pair(v) -> tuple[float, float]:
+    return float(v[0]), float(v[1])
 
 
 def _hemisphere(rng: np.random.Generator, axis: np.ndarray) -> np.ndarray:
@@ -122,15 +116,9 @@ def sample_lighting(rng: np.random.Generator, cfg, t_m2c=None) -> Lighting:
     of irradiance ~ U(cfg.intensity). Each light's irradiance is divided by the number of lights, so the total
     stays in the configured range whatever the count.
     """
-    amb = _range(cfg.ambient, "lighting.ambient")
-    n_lo, n_hi = _range(cfg.num_lights, "lighting.num_lights")
-    if n_lo != int(n_lo) or n_hi != int(n_hi):
-        raise ValueError(f"render.lighting.num_lights must be integers, got {cfg.num_lights!r}")
-    e_dir = _range(cfg.intensity, "lighting.intensity")
-    e_pt = _range(cfg.point_intensity, "lighting.point_intensity")
-    temp = _range(cfg.temperature_k, "lighting.temperature_k", 1000.0)
-    if not 0.0 <= cfg.point_fraction <= 1.0:
-        raise ValueError(f"render.lighting.point_fraction must be in [0, 1], got {cfg.point_fraction!r}")
+    # the ranges were checked when cfg was built (datagen.config.LightingConfig)
+    amb, (n_lo, n_hi), e_dir, e_pt, temp = (_pair(v) for v in (cfg.ambient, cfg.num_lights, cfg.intensity,
+                                                                cfg.point_intensity, cfg.temperature_k))
     axis = np.array([0.0, 0.0, -1.0])
     t = None
     if t_m2c is not None:
@@ -163,9 +151,7 @@ def sample_material(rng: np.random.Generator, cfg) -> dict:
     colour, texture or vertex colours)."""
     out = {}
     for key in ("metallic", "roughness", "color_gain"):
-        lo, hi = _range(getattr(cfg, key), f"material.{key}")
-        if key != "color_gain" and hi > 1.0:
-            raise ValueError(f"render.material.{key} must lie in [0, 1], got {getattr(cfg, key)!r}")
+        lo, hi = _pair(getattr(cfg, key))          # checked when cfg was built (MaterialConfig)
         out[key] = float(rng.uniform(lo, hi))
     return out
 

@@ -25,7 +25,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from datagen.bop import load_scene_gt
-from datagen.config import DatagenError
+from datagen.config import DatagenError, check_range
 
 __all__ = [
     "PoseSamplingError", "PoseSample", "look_at_rotation", "inplane_rotation", "random_inplane_rotation",
@@ -193,13 +193,7 @@ def _check_camera(K, width, height) -> np.ndarray:
 
 
 def _range(name: str, value, lo: float = -np.inf, hi: float = np.inf) -> tuple[float, float]:
-    try:
-        a, b = (float(x) for x in value)
-    except (TypeError, ValueError):
-        raise PoseSamplingError(f"{name} must be a [min, max] pair, got {value!r}") from None
-    if not (lo <= a <= b <= hi):
-        raise PoseSamplingError(f"{name} must satisfy {lo} <= min <= max <= {hi}, got {[a, b]}")
-    return a, b
+    return check_range(value, name, lo, hi, error=PoseSamplingError)
 
 
 # ------------------------------------------------------------------------------------------------ sphere

@@ -78,3 +78,21 @@ def test_cli_negative_count_flag(tmp_path):
     r = subprocess.run([sys.executable, "-m", "datagen.cli", "generate", str(p), "--rendered", "-5"],
                        capture_output=True, text=True)
     assert r.returncode != 0 and "must be >= 0" in r.stderr
+
+
+def test_lighting_ranges_are_checked_when_the_pipeline_loads(tmp_path):
+    """The lighting and material ranges fail at load time, naming the file and the whole key (not per image
+    in a worker); one range check serves every [min, max] setting."""
+    import pytest
+    from gen_fixture import small_pipeline
+    from datagen.config import ConfigError, check_range, load_pipeline
+    p = small_pipeline(tmp_path, render={"lighting": {"num_lights": [1, 2.5]}})
+    with pytest.raises(ConfigError, match=rf"^{p}: 'render.lighting.num_lights' must be \[min, max\] of whole "
+                                          r"numbers with 0 <= min <= max <= 4, got \[1, 2.5\]$"):
+        load_pipeline(p)
+    q = small_pipeline(tmp_path, name="q.yaml", render={"material": {"roughness": [0.5, 1.5]}})
+    with pytest.raises(ConfigError, match=rf"^{q}: 'render.material.roughness' must be \[min, max\]"):
+        load_pipeline(q)
+    assert check_range([1, 3], "k", 0, 4, integer=True) == (1.0, 3.0)
+    with pytest.raises(ConfigError, match="'k' must be"):
+        check_range([3, 1], "k")

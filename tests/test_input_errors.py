@@ -138,14 +138,16 @@ def test_output_under_a_file_or_under_sys(tmp_path, run):
 def test_read_only_output_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, run):
     """A read-only file system, simulated: every file write under the output folder fails with EROFS."""
     out = tmp_path / "ro"
-    real = Path.write_text
 
-    def read_only(self, *a, **kw):
-        if str(self).startswith(str(out)):
-            raise OSError(errno.EROFS, "Read-only file system", str(self))
-        return real(self, *a, **kw)
+    def read_only(real):
+        def write(self, *a, **kw):
+            if str(self).startswith(str(out)):
+                raise OSError(errno.EROFS, "Read-only file system", str(self))
+            return real(self, *a, **kw)
+        return write
 
-    monkeypatch.setattr(Path, "write_text", read_only)
+    monkeypatch.setattr(Path, "write_text", read_only(Path.write_text))
+    monkeypatch.setattr(Path, "write_bytes", read_only(Path.write_bytes))
     one_line(run("generate", pipeline(tmp_path), "--out", out), f"cannot write {out}", "Read-only file system")
     assert not out.exists()
 
