@@ -2,7 +2,7 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test lint bench clean
 setup:
 	@bash scripts/setup.sh
 
@@ -11,6 +11,9 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q -ra tests
+
+lint: setup
+	$(BIN)/ruff check datagen innovcnn tests bench scripts
 
 bench: setup
 	$(BIN)/python bench/generate_throughput.py

@@ -34,8 +34,9 @@ def bare_chunk(cfg, obj_id: int, n: int, seed: int, threads: int) -> int:
     os.environ["LP_NUM_THREADS"] = str(threads)
     import cv2
     import numpy as np
-    from datagen.context import get_context
+
     from datagen import render
+    from datagen.context import get_context
     ctx = get_context(cfg)
     rend = ctx.renderer
     rng = np.random.default_rng(seed)

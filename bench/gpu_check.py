@@ -33,8 +33,8 @@ def run(cmd: list[str], timeout: int) -> str:
 def gl_renderer() -> str:
     from datagen.render import Renderer  # noqa: F401  (sets up the platform)
     try:
-        from OpenGL import GL
         import pyrender
+        from OpenGL import GL
         r = pyrender.OffscreenRenderer(64, 64)
         name = GL.glGetString(GL.GL_RENDERER).decode()
         r.delete()
@@ -50,6 +50,7 @@ def main():
     ap.add_argument("--steps", type=int, default=600, help="PVNet training steps of the smoke run")
     args = ap.parse_args()
     import torch
+
     from datagen.cli import setup_logging
     from datagen.config import load_pipeline
     from datagen.generate import generate

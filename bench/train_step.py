@@ -31,6 +31,20 @@ def sync(dev):
         torch.cuda.synchronize()
 
 
+def _step_fn(kind, net, opt, scaler, prec, x, X, mask, field):
+    """One forward + backward + optimiser step of ``net`` on the fixed batch (the losses in fp32)."""
+    def step():
+        with prec.autocast():
+            out = net(x) if kind == "pvnet" else net(x, X)
+        if kind == "pvnet":
+            loss = pvnet_loss({k: v.float() for k, v in out.items()}, mask, field)[0]
+        else:
+            loss = innovation_loss(out["innov"].float(), out["state_rec"].float(), X.float(), field, mask)[0]
+        opt.zero_grad(set_to_none=True)
+        backward_step(loss, opt, scaler)
+    return step
+
+
 def time_steps(step, steps, dev):
     step()
     step()
@@ -76,21 +90,12 @@ def main():
                     scaler = torch.amp.GradScaler("cuda") if prec.needs_scaler else None
                     x, X = prec.input(img), prec.input(field * mask.unsqueeze(1))
 
-                    def step():
-                        with prec.autocast():
-                            out = net(x) if kind == "pvnet" else net(x, X)
-                        if kind == "pvnet":
-                            loss = pvnet_loss({k: v.float() for k, v in out.items()}, mask, field)[0]
-                        else:
-                            loss = innovation_loss(out["innov"].float(), out["state_rec"].float(), X.float(),
-                                                   field, mask)[0]
-                        opt.zero_grad(set_to_none=True)
-                        backward_step(loss, opt, scaler)
+                    step = _step_fn(kind, net, opt, scaler, prec, x, X, mask, field)
                     ms = time_steps(step, args.steps, dev)
                     base = ms if base is None else base
                     print(f"| {kind} | {B} | {pname} | {'channels_last' if cl else 'NCHW'} | {ms:.0f} | "
                           f"{base / ms:.2f}x |", flush=True)
-                    del net, opt
+                    del net, opt, step
 
 
 if __name__ == "__main__":

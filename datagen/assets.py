@@ -18,9 +18,9 @@ Regenerate with ``python -m datagen.assets [--out DIR]`` (default: the repositor
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from PIL import Image

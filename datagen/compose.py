@@ -52,11 +52,18 @@ import numpy as np
 
 from .blend import POISSON_MARGIN, paste, poisson_blend
 from .config import BLEND_MODES, FuseConfig, check_fuse_config
-from .fusion_source import (DATASET_ROOT_KEY, ComposeError, SourceInstance, SourcePool, dataset_root, get_pool,
-                            source_split_dir)
-from .placement import Placement, paste_order, place_cutout, visible_fractions
 from .frame import Frame, Instance
+from .fusion_source import (
+    DATASET_ROOT_KEY,
+    ComposeError,
+    SourceInstance,
+    SourcePool,
+    dataset_root,
+    get_pool,
+    source_split_dir,
+)
 from .geometry import bbox_obj, project_points
+from .placement import Placement, paste_order, place_cutout, visible_fractions
 
 log = logging.getLogger(__name__)
 

@@ -16,7 +16,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any, Union
 
 import yaml
 
@@ -60,8 +60,8 @@ class ObjectConfig:
     id: int
     mesh: str                          # path, relative to the pipeline file
     name: str = ""
-    units: Optional[str] = None        # "mm" or "m"; None: guessed from the size, with a warning
-    texture: Optional[str] = None      # texture image for an OBJ whose .mtl names none
+    units: str | None = None        # "mm" or "m"; None: guessed from the size, with a warning
+    texture: str | None = None      # texture image for an OBJ whose .mtl names none
     symmetries_discrete: list = field(default_factory=list)    # BOP: list of 16-float 4x4 (mm)
     symmetries_continuous: list = field(default_factory=list)  # BOP: [{"axis": [..], "offset": [..]}]
 
@@ -128,10 +128,10 @@ class MaterialConfig:
 
 @dataclass
 class RenderConfig:
-    platform: Optional[str] = None     # egl | osmesa; unset: env DATAGEN_GL_PLATFORM, else egl
+    platform: str | None = None     # egl | osmesa; unset: env DATAGEN_GL_PLATFORM, else egl
     msaa: bool = False
     edge_blend_px: float = 1.0         # gaussian sigma of the alpha edge when pasting on a background
-    recreate_every: Optional[int] = None  # GL context recreated every N colour frames; None: backend default, 0: never
+    recreate_every: int | None = None  # GL context recreated every N colour frames; None: backend default, 0: never
     lighting: LightingConfig = field(default_factory=LightingConfig)
     material: MaterialConfig = field(default_factory=MaterialConfig)
 
@@ -144,7 +144,7 @@ class PoseConfig:
     distance_mm: list = field(default_factory=lambda: [500.0, 1100.0])
     center_window: list = field(default_factory=lambda: [0.15, 0.15, 0.85, 0.85])  # x0, y0, x1, y1 in [0, 1]
     min_visible_fraction: float = 0.7  # of the projected silhouette kept inside the image
-    scene_gt: Optional[str] = None     # BOP scene_gt.json, for sampler: scene_gt
+    scene_gt: str | None = None     # BOP scene_gt.json, for sampler: scene_gt
     jitter_deg: float = 5.0
     jitter_mm: float = 10.0
 
@@ -152,7 +152,7 @@ class PoseConfig:
 @dataclass
 class BackgroundConfig:
     source: str = "procedural"         # procedural | a folder of photos (searched recursively)
-    test_source: Optional[str] = None  # backgrounds of the test and val splits; None: kept apart by seed
+    test_source: str | None = None  # backgrounds of the test and val splits; None: kept apart by seed
     procedural_pool: int = 64          # procedural: images made once per process and re-cropped, re-coloured
                                        # and re-cluttered per image (0: each background made from scratch)
 
@@ -184,7 +184,7 @@ class FuseConfig:
 class GenerateConfig:
     workers: int = 2
     backend: str = "loky"              # loky | dask
-    scheduler: Optional[str] = None    # dask scheduler address; None: a LocalCluster
+    scheduler: str | None = None    # dask scheduler address; None: a LocalCluster
     shard_size: int = 250
     scene_size: int = 1000
     jpeg_quality: int = 95
@@ -373,7 +373,7 @@ def load_pipeline(path: str | Path) -> PipelineConfig:
 BLEND_MODES = ("none", "gaussian", "box", "motion", "poisson")
 
 
-def check_fuse_config(cfg: "FuseConfig", where: str = "<config>") -> None:
+def check_fuse_config(cfg: FuseConfig, where: str = "<config>") -> None:
     """Validate the fusion settings (``train_fuse`` section); raises :class:`ConfigError` naming the file and
     the key (at load time, from :func:`validate`; again where fusion starts on a config built in code)."""
     modes = cfg.blending

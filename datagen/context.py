@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["GenContext", "get_context", "config_digest", "load_objects"]
 
-_CONTEXTS: dict[str, "GenContext"] = {}
+_CONTEXTS: dict[str, GenContext] = {}
 
 
 def config_digest(cfg: PipelineConfig) -> str:

@@ -63,13 +63,37 @@ import numpy as np
 
 from .config import ConfigError, PipelineConfig, check_fuse_config, resolve_path
 from .context import get_context
+from .dataset_files import (
+    DATASET_ENTRIES,
+    RUN_ONLY_KEYS,
+    config_differences,
+    prepare_output,
+    read_dataset_yaml,
+    write_dataset_files,
+)
 from .inputs import input_digests
-from .dataset_files import (DATASET_ENTRIES, RUN_ONLY_KEYS, config_differences, prepare_output,
-                            read_dataset_yaml, write_dataset_files)
 from .runlock import RUN_FILE, GenerationError, claim_run, io_error, refuse_if_in_use, release_run
-from .shards import (DISK_FULL, DISK_MARGIN, SPLIT_CODES, Shard, ShardResult, disk_full_error, done_marker,
-                     final_dir, finalize_scene, frame_makers, human_bytes, image_rng, pending_shards, plan_shards,
-                     reopen_damaged_scenes, run_shard, scene_key, sweep_markers, tmp_scene_dir)
+from .shards import (
+    DISK_FULL,
+    DISK_MARGIN,
+    SPLIT_CODES,
+    Shard,
+    ShardResult,
+    disk_full_error,
+    done_marker,
+    final_dir,
+    finalize_scene,
+    frame_makers,
+    human_bytes,
+    image_rng,
+    pending_shards,
+    plan_shards,
+    reopen_damaged_scenes,
+    run_shard,
+    scene_key,
+    sweep_markers,
+    tmp_scene_dir,
+)
 
 log = logging.getLogger(__name__)
 

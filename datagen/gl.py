@@ -16,7 +16,6 @@ import os
 import sys
 import weakref
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
@@ -62,7 +61,7 @@ def available_backends() -> list:
     return [name for name, b in RENDERERS.items() if ctypes.util.find_library(b.library) is not None]
 
 
-def resolve_platform(platform: Optional[str] = None) -> str:
+def resolve_platform(platform: str | None = None) -> str:
     """The platform name: ``platform``, else env ``DATAGEN_GL_PLATFORM``, else ``'egl'``.
 
     Raises :class:`RendererError` for a name not in ``RENDERERS``."""
@@ -85,9 +84,9 @@ class _ProcessState:
     """The process-wide GL state: the platform chosen at first import, the context, the shared Renderer."""
 
     def __init__(self):
-        self.platform: Optional[str] = None
+        self.platform: str | None = None
         self.pyrender = None
-        self.context: Optional[_GLContext] = None
+        self.context: _GLContext | None = None
         self.shared = None                 # the process's shared datagen.render.Renderer
 
 
@@ -139,6 +138,7 @@ class _GLContext:
         try:
             if self.name == "egl":
                 from pyrender.platforms import egl
+
                 from .egl_devices import choose_device
                 device, self.cuda_ordinal = choose_device(egl)
                 platform = egl.EGLPlatform(1, 1, device=device)

@@ -22,8 +22,8 @@ import numpy as np
 from . import bop
 from .config import DatagenError
 from .files import atomic_write_bytes
-from .integrity import NO_DEPTH_SPLITS, check_scene
 from .geometry import project_points
+from .integrity import NO_DEPTH_SPLITS, check_scene
 
 log = logging.getLogger(__name__)
 
@@ -233,7 +233,7 @@ def write_contact_sheet(records: list, info: dict, kpts: dict, path: Path, sampl
         img = cv2.imread(str(r.rgb), cv2.IMREAD_COLOR)
         if img is None:
             raise InspectError(f"{r.rgb}: unreadable image")
-        for j, inst in enumerate(r.instances):
+        for inst in r.instances:
             color = _COLORS[inst.obj_id % len(_COLORS)][::-1]
             m = cv2.imread(str(inst.mask_visib), cv2.IMREAD_GRAYSCALE)
             if m is not None:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Optional
 
 import numpy as np
 
@@ -53,10 +52,10 @@ class Light:
 
     kind: str
     intensity: float
-    direction: Optional[np.ndarray] = None
-    position: Optional[np.ndarray] = None
+    direction: np.ndarray | None = None
+    position: np.ndarray | None = None
     color: np.ndarray = field(default_factory=lambda: np.ones(3))
-    temperature_k: Optional[float] = None
+    temperature_k: float | None = None
 
     def __post_init__(self):
         if self.kind not in ("directional", "point"):

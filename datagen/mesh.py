@@ -20,9 +20,9 @@ import functools
 import io
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 import trimesh
@@ -30,8 +30,8 @@ from PIL import Image
 from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.distance import cdist
 
-from .files import atomic_write_bytes
 from .config import DatagenError
+from .files import atomic_write_bytes
 
 __all__ = [
     "MeshError", "Mesh", "load_mesh", "diameter", "models_info_entry", "write_bop_ply", "sample_texture",
@@ -111,12 +111,12 @@ class Mesh:
     """
     vertices: np.ndarray
     faces: np.ndarray
-    vertex_colors: Optional[np.ndarray] = None
-    render: Optional[trimesh.Trimesh] = None
-    texture: Optional[np.ndarray] = None
-    path: Optional[Path] = None
+    vertex_colors: np.ndarray | None = None
+    render: trimesh.Trimesh | None = None
+    texture: np.ndarray | None = None
+    path: Path | None = None
     units_in_file: str = "mm"
-    uv: Optional[np.ndarray] = None
+    uv: np.ndarray | None = None
 
     def __post_init__(self):
         self.vertices = np.asarray(self.vertices, dtype=np.float64).reshape(-1, 3)
@@ -147,7 +147,7 @@ class Mesh:
 # ------------------------------------------------------------------------------------------------ loading
 
 
-def load_mesh(path: str | Path, units: Optional[str] = None, texture: str | Path | None = None) -> Mesh:
+def load_mesh(path: str | Path, units: str | None = None, texture: str | Path | None = None) -> Mesh:
     """Load a PLY or OBJ mesh, in millimetres.
 
     Args:
@@ -224,7 +224,7 @@ def _check_geometry(path: Path, verts: np.ndarray, faces: np.ndarray) -> None:
         raise MeshError(f"{path}: a face refers to a vertex that does not exist")
 
 
-def _normalise_colors(vc) -> Optional[np.ndarray]:
+def _normalise_colors(vc) -> np.ndarray | None:
     """Vertex colours of any common encoding -> (N, 3) float32 in 0..1, or None."""
     if vc is None:
         return None
@@ -342,7 +342,7 @@ def _map_kd_path(rest: str, folders: Sequence[Path]) -> Path:
     return Path(os.path.normpath(next((c for c in cands if c.is_file()), cands[0])))
 
 
-def _obj_materials(path: Path, text: str) -> tuple[Optional[Path], list]:
+def _obj_materials(path: Path, text: str) -> tuple[Path | None, list]:
     """(the OBJ's material file or None, [(line number, texture path), ...] of its ``map_Kd`` statements).
 
     As trimesh, the first ``mtllib`` statement counts, relative to the OBJ's folder; a texture is looked up

@@ -4,8 +4,8 @@ mask in the output image, the paste order (far to near) and the visible fraction
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import cv2
 import numpy as np

@@ -19,8 +19,9 @@ another) and :func:`homography_from_rotation` (the exact image warp of such a ro
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -254,7 +255,7 @@ class SpherePoseSampler:
 
     @classmethod
     def from_config(cls, cfg, K: np.ndarray, width: int, height: int, model_points: np.ndarray,
-                    **kwargs) -> "SpherePoseSampler":
+                    **kwargs) -> SpherePoseSampler:
         """Build from a :class:`datagen.config.PoseConfig`."""
         return cls(K, width, height, model_points, elevation_deg=cfg.elevation_deg, inplane_deg=cfg.inplane_deg,
                    distance_mm=cfg.distance_mm, center_window=cfg.center_window,
@@ -358,7 +359,7 @@ class SceneGtPoseSampler:
     @classmethod
     def from_config(cls, cfg, poses: Sequence[tuple[np.ndarray, np.ndarray]], K: np.ndarray | None = None,
                     width: int | None = None, height: int | None = None,
-                    model_points: np.ndarray | None = None, **kwargs) -> "SceneGtPoseSampler":
+                    model_points: np.ndarray | None = None, **kwargs) -> SceneGtPoseSampler:
         """Build from a :class:`datagen.config.PoseConfig` and loaded ``poses``; the visibility threshold is
         applied when the camera and model points are given."""
         have = K is not None and width is not None and height is not None and model_points is not None

@@ -23,7 +23,8 @@ PATCHED_PYRENDER = ("0.1.45",)      # the versions whose private API these class
 def _check_version(pyrender) -> None:
     version = getattr(pyrender, "__version__", None)
     if version is None:
-        from importlib.metadata import PackageNotFoundError, version as dist_version
+        from importlib.metadata import PackageNotFoundError
+        from importlib.metadata import version as dist_version
         try:
             version = dist_version("pyrender")
         except PackageNotFoundError:

@@ -27,15 +27,30 @@ are binary and exact either way.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
 
 import numpy as np
 
-from .gl import (ENV_PLATFORM, RENDERERS, RendererError, _STATE, _context, _import_pyrender, available_backends,
-                 resolve_platform)
-from .lighting import (DEFAULT_MATERIAL, Light, Lighting, default_lighting, kelvin_to_rgb, sample_lighting,
-                       sample_material)
+from .gl import (
+    _STATE,
+    ENV_PLATFORM,
+    RENDERERS,
+    RendererError,
+    _context,
+    _import_pyrender,
+    available_backends,
+    resolve_platform,
+)
+from .lighting import (
+    DEFAULT_MATERIAL,
+    Light,
+    Lighting,
+    default_lighting,
+    kelvin_to_rgb,
+    sample_lighting,
+    sample_material,
+)
 from .pyrender_ext import gl_classes
 
 __all__ = [
@@ -104,8 +119,8 @@ class _ObjectData:
     positions: np.ndarray                 # (V, 3) float32 mm
     normals: np.ndarray                   # (V, 3) float32
     indices: np.ndarray                   # (F, 3) uint32
-    texcoord: Optional[np.ndarray]        # (V, 2) float32
-    color: Optional[np.ndarray]           # (V, 4) float32 linear RGBA
+    texcoord: np.ndarray | None        # (V, 2) float32
+    color: np.ndarray | None           # (V, 4) float32 linear RGBA
     texture: object                       # pyrender Texture or None
     base_color: np.ndarray                # (3,) linear RGB
     slots: list = field(default_factory=list)   # of (Mesh, Node, MetallicRoughnessMaterial)
@@ -172,7 +187,7 @@ class RenderOutput:
     masks_visib: (N, H, W) bool visible mask; disjoint, each within its full mask, union = depth > 0.
     """
 
-    color: Optional[np.ndarray]
+    color: np.ndarray | None
     depth: np.ndarray
     masks: np.ndarray
     masks_visib: np.ndarray
@@ -202,8 +217,8 @@ class Renderer:
     (OSMesa 300, EGL 0 = never). znear, zfar: clipping planes in mm.
     """
 
-    def __init__(self, width: int, height: int, platform: Optional[str] = None, msaa: bool = False,
-                 recreate_every: Optional[int] = None, znear: float = DEFAULT_ZNEAR_MM,
+    def __init__(self, width: int, height: int, platform: str | None = None, msaa: bool = False,
+                 recreate_every: int | None = None, znear: float = DEFAULT_ZNEAR_MM,
                  zfar: float = DEFAULT_ZFAR_MM):
         self.platform = resolve_platform(platform)
         backend = RENDERERS[self.platform]
@@ -296,7 +311,7 @@ class Renderer:
 
     # -- per-frame state --
 
-    def _set_lighting(self, lighting: Optional[Lighting]):
+    def _set_lighting(self, lighting: Lighting | None):
         pr = self._pr
         lighting = default_lighting() if lighting is None else lighting
         if not isinstance(lighting, Lighting):
@@ -326,7 +341,7 @@ class Renderer:
                 obj = pr.PointLight(color=light.color, intensity=light.intensity)
             self._light_nodes.append(self._scene.add(obj, pose=pose))
 
-    def _apply_material(self, data: _ObjectData, material, mat: Optional[dict]):
+    def _apply_material(self, data: _ObjectData, material, mat: dict | None):
         m = DEFAULT_MATERIAL if mat is None else mat
         unknown = set(m) - set(DEFAULT_MATERIAL)
         if unknown:
@@ -359,7 +374,7 @@ class Renderer:
 
     # -- rendering --
 
-    def render(self, instances: Sequence, K, lighting: Optional[Lighting] = None, materials=None,
+    def render(self, instances: Sequence, K, lighting: Lighting | None = None, materials=None,
                need_color: bool = True) -> RenderOutput:
         """Render object instances.
 
@@ -473,8 +488,8 @@ class Renderer:
         return materials
 
 
-def get_renderer(width: int, height: int, platform: Optional[str] = None, msaa: bool = False,
-                 recreate_every: Optional[int] = None) -> Renderer:
+def get_renderer(width: int, height: int, platform: str | None = None, msaa: bool = False,
+                 recreate_every: int | None = None) -> Renderer:
     """The process-wide :class:`Renderer`, created at the first call and reused after (its objects stay
     registered). A different size resizes it (framebuffers only); ``msaa`` and ``recreate_every`` (None: the
     backend default) are switched in place. A different platform than the process's raises

@@ -16,7 +16,6 @@ import time
 import uuid
 from pathlib import Path
 
-
 from . import bop
 from .config import DatagenError
 

@@ -12,10 +12,10 @@ import cv2
 import numpy as np
 
 from . import render
-from .lighting import sample_lighting, sample_material
 from .context import GenContext
 from .frame import Frame, Instance
 from .geometry import bbox_obj, mask_bbox, project_points
+from .lighting import sample_lighting, sample_material
 
 __all__ = ["rendered_frame", "test_frame", "val_frame", "blend_over"]
 

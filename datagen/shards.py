@@ -28,8 +28,8 @@ from . import bop
 from .config import PipelineConfig
 from .context import get_context
 from .integrity import NO_DEPTH_SPLITS, check_scene
-from .writer import make_scene_dirs, write_frame, write_scene_json
 from .runlock import GenerationError, check_owner
+from .writer import make_scene_dirs, write_frame, write_scene_json
 
 __all__ = ["SPLIT_CODES", "PER_OBJECT_SPLITS", "image_rng", "frame_makers", "Shard", "ShardResult", "plan_shards",
            "run_shard", "finalize_scene", "tmp_scene_dir", "pending_shards", "reopen_damaged_scenes"]

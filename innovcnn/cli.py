@@ -75,9 +75,9 @@ def cmd_run(args) -> int:
 def cmd_predict(args) -> int:
     import cv2
 
-    from .evaluate import EvaluationError
     from .bop_results import write_bop19_csv
     from .config import load_sections
+    from .evaluate import EvaluationError
     from .pipeline import object_ids, runs_root
     from .predict import IMAGE_SUFFIXES, Predictor, draw_prediction, parse_K
     cfg = _load(args)

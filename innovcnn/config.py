@@ -10,16 +10,15 @@ schedule is compressed into the step budget so that the learning rate reaches ``
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from dataclasses import dataclass, field
-from typing import Optional
+from pathlib import Path
 
 from datagen.config import ConfigError, PipelineConfig, from_dict
 
 from .augment import AugmentConfig
 from .losses import LOSS_NORMS
-from .sources import parse_train_sources
 from .precision import PRECISIONS
+from .sources import parse_train_sources
 
 __all__ = ["PVNetTrainConfig", "InnovTrainConfig", "EvaluateConfig", "ZoomConfig", "load_sections",
            "learning_rate", "LR_SCHEDULES"]
@@ -69,8 +68,8 @@ class PVNetTrainConfig:
     max_steps: int = 0                 # stop after this many optimiser steps in all (0: epochs decide)
     device: str = "auto"               # auto | cpu | cuda
     precision: str = "auto"            # auto | fp32 | bf16 | fp16 (autocast; losses and voting stay fp32)
-    channels_last: Optional[bool] = None   # None: auto (on for CPU and CUDA)
-    backbone_weights: Optional[str] = None   # a torchvision resnet18 state_dict file, or imagenet (torch hub cache)
+    channels_last: bool | None = None   # None: auto (on for CPU and CUDA)
+    backbone_weights: str | None = None   # a torchvision resnet18 state_dict file, or imagenet (torch hub cache)
     seed: int = 0
     net_width: float = 1.0             # channel multiplier (1.0 is the paper's net; small only for CPU tests)
     log_every: int = 20                # steps between metrics.jsonl lines
@@ -119,15 +118,15 @@ class EvaluateConfig:
     inlier_thresh: float = 0.99
     pnp: str = "uncertainty"           # uncertainty | iterative | epnp
     seed: int = 0
-    test_targets: Optional[str] = None  # BOP test_targets_bop19.json for real splits
-    data: Optional[dict] = None        # {root, split}: the dataset scored (default: the generated one, `split`)
-    min_visib_fract: Optional[float] = None   # instances scored: visib_fract >= this (None: 0.1 with `data`, else 0)
+    test_targets: str | None = None  # BOP test_targets_bop19.json for real splits
+    data: dict | None = None        # {root, split}: the dataset scored (default: the generated one, `split`)
+    min_visib_fract: float | None = None   # instances scored: visib_fract >= this (None: 0.1 with `data`, else 0)
     image_lists: dict = field(default_factory=dict)   # obj_id -> text file of the image ids scored (LINEMOD splits)
     precision: str = "auto"            # of the networks at test time (voting and PnP stay fp32)
     zoom: bool = True                  # the zoomed second pass when the PVNet was trained with zoom.prob > 0
 
 
-def _check_evaluate_data(ev: "EvaluateConfig", base_dir: str, where: str) -> None:
+def _check_evaluate_data(ev: EvaluateConfig, base_dir: str, where: str) -> None:
     """Check ``evaluate.data``, ``min_visib_fract`` and ``image_lists``; resolve their paths against the
     pipeline file's folder (``data`` becomes {root: absolute path, split})."""
     def resolve(p: str) -> str:
@@ -156,7 +155,7 @@ def _check_evaluate_data(ev: "EvaluateConfig", base_dir: str, where: str) -> Non
     ev.image_lists = lists
 
 
-def min_visib(ev: "EvaluateConfig") -> float:
+def min_visib(ev: EvaluateConfig) -> float:
     """The visibility filter in force: ``min_visib_fract``, or 0.1 on a configured real set (``data``), as the
     BOP evaluation does, and 0 on the generated test split."""
     if ev.min_visib_fract is not None:

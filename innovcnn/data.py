@@ -33,8 +33,10 @@ from torch.utils.data import Dataset
 from datagen.bop import BopError, iter_split, load_keypoints
 from datagen.geometry import project_points
 from datagen.targets import vector_field
-from innovcnn.augment import AugmentConfig, augment as augment_sample, sample_zoom_affine
+from innovcnn.augment import AugmentConfig, sample_zoom_affine
+from innovcnn.augment import augment as augment_sample
 from innovcnn.fields import vector_field_torch as batch_vector_field  # the loader's name for it
+
 from .errors import InnovcnnError
 
 __all__ = ["DatasetError", "PoseDataset", "IMAGENET_MEAN", "IMAGENET_STD", "batch_vector_field", "normalize_image",

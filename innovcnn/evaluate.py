@@ -25,16 +25,17 @@ import torch
 from datagen import bop
 
 from . import metrics as M
-from .config import EvaluateConfig, min_visib
 from .augment import transform_points, warp_image, zoom_affine
+from .config import EvaluateConfig, min_visib
 from .data import DatasetError, PoseDataset, normalize_image, read_image
-from .precision import resolve_precision
+from .errors import InnovcnnError
 from .fields import normalize_field, vector_field_torch
 from .pnp import PnPError, solve_pnp
+from .precision import resolve_precision
 from .refine import network_innovation, refine
+from .selection import target_indices
 from .train import load_checkpoint, model_from_checkpoint, resolve_device
 from .voting import ransac_voting
-from .errors import InnovcnnError
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +64,7 @@ def load_object_model(root: str | Path, obj_id: int, max_points: int = 3000,
     ``models/`` (``obj_XXXXXX.ply`` and ``models_info.json``), and ``kpts_3d`` (K, 3) mm, or else the
     dataset's ``keypoints.json``."""
     from datagen.mesh import load_mesh
+
     from .sources import models_dir
     root = Path(root)
     mdir = models_dir(root, ("models_eval", "models"))
@@ -137,63 +139,6 @@ def _sd(X: torch.Tensor, mask: torch.Tensor, kpts_gt: torch.Tensor) -> np.ndarra
     X_gt = vector_field_torch(mask, kpts_gt.to(X.dtype))
     return np.asarray([float(M.state_distance(X[b], X_gt[b], mask[b])) if bool(mask[b].any()) else float("nan")
                        for b in range(X.shape[0])])
-
-
-def read_image_list(path: str | Path) -> set[int]:
-    """Image ids of a LINEMOD-style split file: one per line, a number or a file name whose stem is one
-    (``000123``, ``123``, ``rgb/000123.png``, ``JPEGImages/000123.jpg``); blank lines and ``#`` comments skipped."""
-    path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as exc:
-        raise EvaluationError(f"{path}: cannot read the image list ({exc.strerror or exc})") from None
-    ids = set()
-    for n, line in enumerate(lines, 1):
-        line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
-        stem = Path(line.replace("\\", "/")).stem
-        if not stem.isdigit():
-            raise EvaluationError(f"{path}:{n}: {line!r} is not an image id")
-        ids.add(int(stem))
-    return ids
-
-
-def target_indices(ds: PoseDataset, obj_id: int, targets_file: str | None, image_list: str | None = None
-                   ) -> list[int]:
-    """Sample indices to score: all, or those in the images that a BOP ``test_targets_bop19.json`` lists for
-    ``obj_id`` (entries {"scene_id", "im_id", "obj_id", "inst_count"}), and of those the images whose id
-    ``image_list`` holds (:func:`read_image_list`). A listed image that the split does not have is an error."""
-    import json
-    have = {(scene, im) for _, scene, im in ds.images}
-    keep = None
-    if targets_file:
-        path = Path(targets_file)
-        try:
-            entries = json.loads(path.read_text())
-            keep = {(int(e["scene_id"]), int(e["im_id"])) for e in entries if int(e["obj_id"]) == obj_id}
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise EvaluationError(f"{path}: not a readable BOP test targets file ({exc})") from None
-        missing = sorted(keep - have)
-        if missing:
-            raise EvaluationError(f"{path}: names image {missing[0][1]} of scene {missing[0][0]}, which the split "
-                                  f"'{ds.splits[0]}' of {ds.root} does not have ({len(missing)} such)")
-    ids = None
-    if image_list:
-        ids = read_image_list(image_list)
-        missing = sorted(ids - {im for _, im in have})
-        if missing:
-            raise EvaluationError(f"{image_list}: names image {missing[0]}, which the split '{ds.splits[0]}' of "
-                                  f"{ds.root} does not have ({len(missing)} such)")
-    out = []
-    for i in range(len(ds)):
-        w = ds.info(i)
-        if keep is not None and (w["scene_id"], w["im_id"]) not in keep:
-            continue
-        if ids is not None and w["im_id"] not in ids:
-            continue
-        out.append(i)
-    return out
 
 
 def _source_K(sample_K: torch.Tensor, affine: torch.Tensor) -> np.ndarray:
@@ -300,16 +245,10 @@ def pvnet_passes(models: LoadedModels, img: torch.Tensor, A1: list, sources) -> 
     return img, out, out["seg"].argmax(1) > 0, A2, srcs
 
 
-@torch.no_grad()
-def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: EvaluateConfig,
-                    innov_ckpt: str | Path | None = None, device: str | None = None,
-                    overlay_dir: str | Path | None = None, mask_override=None, progress: bool = True) -> dict:
-    """Evaluate PVNet (and PVNet + Innovation) on object ``obj_id`` of ``ev.split``.
-
-    ``mask_override`` (tests only): a callable (sample) -> mask that replaces the *true* mask of a sample;
-    results must not change with it, since inference never reads the true mask.
-    Returns {"obj_id", "images", "pvnet": [per-image], "innov": [per-image] or None, "curve": {...}}."""
-    models = load_models(pvnet_ckpt, ev, innov_ckpt, device)
+def scored_samples(root: str | Path, obj_id: int, models: LoadedModels, ev: EvaluateConfig) -> tuple:
+    """What is scored for ``obj_id``: (the split ``ev.split`` of ``root`` as a :class:`PoseDataset` at the
+    models' resolution, the sample indices chosen by the targets file, the image list and ``max_images``, the
+    :class:`ObjectModel` with the keypoints the PVNet was trained on)."""
     obj = load_object_model(root, obj_id, kpts_3d=models.kpts_3d)
     try:
         ds = PoseDataset(root, splits=(ev.split,), obj_id=obj_id, out_hw=models.out_hw, augment=None,
@@ -321,20 +260,109 @@ def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: E
         order = order[:ev.max_images]
     if not order:
         raise EvaluationError(f"{root}: no test images of object {obj_id} in split '{ev.split}'")
-    return evaluate_models(models, ds, order, obj, ev, overlay_dir=overlay_dir, mask_override=mask_override,
-                           progress=progress)
+    return ds, order, obj
+
+
+@torch.no_grad()
+def evaluate_object(root: str | Path, obj_id: int, pvnet_ckpt: str | Path, ev: EvaluateConfig,
+                    innov_ckpt: str | Path | None = None, device: str | None = None,
+                    overlay_dir: str | Path | None = None, progress: bool = True) -> dict:
+    """Evaluate PVNet (and PVNet + Innovation) on object ``obj_id`` of ``ev.split``: :func:`load_models`,
+    :func:`scored_samples`, :func:`evaluate_models`.
+    Returns {"obj_id", "images", "pvnet": [per-image], "innov": [per-image] or None, "curve": {...}}."""
+    models = load_models(pvnet_ckpt, ev, innov_ckpt, device)
+    ds, order, obj = scored_samples(root, obj_id, models, ev)
+    return evaluate_models(models, ds, order, obj, ev, overlay_dir=overlay_dir, progress=progress)
+
+
+@dataclass
+class _Batch:
+    """One evaluation batch after PVNet: the samples and where they come from, the last pass's images, mask
+    and affines (source -> network input), the cameras (source, network input), the true poses and keypoints."""
+    s0: int
+    samples: list
+    infos: list
+    img: torch.Tensor
+    pmask: torch.Tensor
+    A2: list
+    srcs: list | None
+    K_src: list
+    K_out: list
+    gts: list
+    kpts_np: list
+    kpts_gt: torch.Tensor
+    scale: list
+    X0: torch.Tensor
+
+
+def _pvnet_batch(models: LoadedModels, ds, idx: list, s0: int) -> _Batch:
+    """Run PVNet's passes on samples ``idx`` of ``ds``."""
+    samples = [ds[i] for i in idx]
+    infos = [ds.info(int(s["index"])) for s in samples]
+    img = torch.stack([s["img"] for s in samples]).to(models.device)
+    K_src = [_source_K(s["K"], s["affine"]) for s in samples]
+    gts = [(s["R_m2c"].double().numpy(), s["t_m2c"].double().numpy()) for s in samples]
+    A1 = [np.vstack([s["affine"].double().numpy(), [0.0, 0.0, 1.0]]) for s in samples]
+    cache: dict = {}
+
+    def sources():
+        return [cache.setdefault(w["rgb"], read_image(w["rgb"])) for w in infos]
+    img, out, pmask, A2, srcs = pvnet_passes(models, img, A1, sources)
+    kpts_np = [transform_points(A, w["kpts_2d"]) for A, w in zip(A2, infos)]
+    return _Batch(s0=s0, samples=samples, infos=infos, img=img, pmask=pmask, A2=A2, srcs=srcs, K_src=K_src,
+                  K_out=[A @ K for A, K in zip(A2, K_src)], gts=gts, kpts_np=kpts_np,
+                  kpts_gt=torch.from_numpy(np.stack(kpts_np)).float().to(models.device),
+                  scale=[float(np.sqrt(abs(np.linalg.det(A[:2, :2])))) for A in A2],
+                  X0=normalize_field(out["vertex"]) * pmask.unsqueeze(1))
+
+
+def _poses(batch: _Batch, X: torch.Tensor, obj: ObjectModel, ev: EvaluateConfig, stage: int) -> tuple:
+    """(poses, scores, state distances) of the field ``X`` of a batch; ``stage`` seeds the voting."""
+    poses = pose_from_field(batch.pmask, X, obj.kpts_3d, batch.K_out, ev,
+                            voting_generator(X.device, ev.seed, batch.s0, stage))
+    scores = [score_pose(q["R"], q["t"], *batch.gts[b], batch.K_src[b], obj) for b, q in enumerate(poses)]
+    return poses, scores, _sd(X, batch.pmask, batch.kpts_gt)
+
+
+def _rows(batch: _Batch, poses, sds, scores, seconds: float) -> list:
+    """The per-image rows of a batch's poses."""
+    out = []
+    for b, p in enumerate(poses):
+        ke = _kpt_error(p["kpts_2d"], batch.kpts_np[b])
+        out.append({"index": int(batch.samples[b]["index"]), "scene_id": batch.infos[b]["scene_id"],
+                    "im_id": batch.infos[b]["im_id"], "reason": p["reason"], "sd": float(sds[b]), **scores[b],
+                    "kpt_err": ke, "kpt_err_src": ke / batch.scale[b], "R": p["R"], "t": p["t"], "time_s": seconds})
+    return out
+
+
+class _CurveRecorder:
+    """The refinement's callback: poses, scores and state distances at the recorded iterations (t = 0 is
+    PVNet's, already computed); the seconds it spent, to leave out of the refinement's time."""
+
+    def __init__(self, batch: _Batch, obj: ObjectModel, ev: EvaluateConfig, record_ts: set, first: tuple):
+        self.batch, self.obj, self.ev, self.record_ts = batch, obj, ev, record_ts
+        self.at = {0: first}                      # t -> (sds, scores, poses)
+        self.seconds = 0.0
+
+    def __call__(self, t, X, active):
+        if t not in self.record_ts or t == 0:
+            return
+        t0 = time.perf_counter()
+        poses, scores, sds = _poses(self.batch, X, self.obj, self.ev, t)
+        self.at[t] = (sds, scores, poses)
+        self.seconds += time.perf_counter() - t0
 
 
 @torch.no_grad()
 def evaluate_models(models: LoadedModels, ds: PoseDataset, order: list, obj: ObjectModel, ev: EvaluateConfig,
-                    overlay_dir: str | Path | None = None, mask_override=None, progress: bool = True) -> dict:
+                    overlay_dir: str | Path | None = None, progress: bool = True) -> dict:
     """The evaluation of :func:`evaluate_object` on samples ``order`` of ``ds`` with loaded models.
 
     First pass: PVNet on the whole image at its training size. With a zoomed PVNet (``zoom_fill``), a second
     pass on a crop of the full-resolution image around the first pass's mask (the crop's camera is
     ``A @ K_source``, a pinhole matrix); voting, PnP and the Innovation CNN's refinement run on that pass."""
     from tqdm import tqdm
-    dev, prec, innov = models.device, models.precision, models.innov
+    prec, innov = models.precision, models.innov
     n = len(order)
     first = ds[order[0]]
     M.check_units(obj.pts, first["t_m2c"].numpy(), obj.diameter)
@@ -347,86 +375,48 @@ def evaluate_models(models: LoadedModels, ds: PoseDataset, order: list, obj: Obj
     bar = tqdm(total=n, desc=f"evaluate obj {obj.obj_id}", unit="img", disable=not progress)
     for s0 in range(0, n, ev.batch_size):
         t_batch = time.perf_counter()
-        samples = [ds[i] for i in order[s0:s0 + ev.batch_size]]
-        infos = [ds.info(int(s["index"])) for s in samples]
-        if mask_override is not None:
-            for s in samples:
-                s["mask"] = mask_override(s)
-        img = torch.stack([s["img"] for s in samples]).to(dev)
-        K_src = [_source_K(s["K"], s["affine"]) for s in samples]
-        gts = [(s["R_m2c"].double().numpy(), s["t_m2c"].double().numpy()) for s in samples]
-        A1 = [np.vstack([s["affine"].double().numpy(), [0.0, 0.0, 1.0]]) for s in samples]
-        cache: dict = {}
-        img, out, pmask, A2, srcs = pvnet_passes(
-            models, img, A1, lambda: [cache.setdefault(w["rgb"], read_image(w["rgb"])) for w in infos])
-        K_out = [A @ K for A, K in zip(A2, K_src)]
-        kpts_np = [transform_points(A, w["kpts_2d"]) for A, w in zip(A2, infos)]
-        kpts_gt = torch.from_numpy(np.stack(kpts_np)).float().to(dev)
-        scale = [float(np.sqrt(abs(np.linalg.det(A[:2, :2])))) for A in A2]
-        X0 = normalize_field(out["vertex"]) * pmask.unsqueeze(1)
-        poses0 = pose_from_field(pmask, X0, obj.kpts_3d, K_out, ev, voting_generator(dev, ev.seed, s0, 0))
-        sd0 = _sd(X0, pmask, kpts_gt)
-
-        def row(b, p, sd, score, seconds):
-            ke = _kpt_error(p["kpts_2d"], kpts_np[b])
-            return {"index": int(samples[b]["index"]), "scene_id": infos[b]["scene_id"], "im_id": infos[b]["im_id"],
-                    "reason": p["reason"], "sd": float(sd), **score, "kpt_err": ke, "kpt_err_src": ke / scale[b],
-                    "R": p["R"], "t": p["t"], "time_s": seconds}
-
-        t_pv = (time.perf_counter() - t_batch) / len(samples)
-        scores0 = [score_pose(p["R"], p["t"], *gts[b], K_src[b], obj) for b, p in enumerate(poses0)]
-        for b, p in enumerate(poses0):
-            res_pv.append(row(b, p, sd0[b], scores0[b], t_pv))
-        posesT = poses0
+        batch = _pvnet_batch(models, ds, order[s0:s0 + ev.batch_size], s0)
+        nb = len(batch.samples)
+        poses0, scores0, sd0 = _poses(batch, batch.X0, obj, ev, 0)
+        t_pv = (time.perf_counter() - t_batch) / nb
+        res_pv += _rows(batch, poses0, sd0, scores0, t_pv)
+        posesT, recorder = poses0, None
         if innov is not None:
-            curve_batch, curve_batch_time = {}, []
-
-            def on_iter(t, X, active):
-                if t == 0:                      # X(0): PVNet's poses and scores, already computed
-                    curve_batch[0] = (sd0, scores0, poses0)
-                if t not in record_ts or t == 0:
-                    return
-                t_cb0 = time.perf_counter()
-                sds = _sd(X, pmask, kpts_gt)
-                poses = pose_from_field(pmask, X, obj.kpts_3d, K_out, ev, voting_generator(dev, ev.seed, s0, t))
-                curve_batch[t] = (sds, [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj)
-                                        for b, q in enumerate(poses)], poses)
-                curve_batch_time.append(time.perf_counter() - t_cb0)
-
+            recorder = _CurveRecorder(batch, obj, ev, record_ts, (sd0, scores0, poses0))
             t_ref = time.perf_counter()
-            rr = refine(X0, pmask, network_innovation(innov, prec.input(img), prec), alpha=ev.alpha,
-                        t_max=ev.t_max, tol=ev.tol, callback=on_iter)
-            t_cb = sum(curve_batch_time)
-            posesT = pose_from_field(pmask, rr.X, obj.kpts_3d, K_out, ev, voting_generator(dev, ev.seed, s0, ev.t_max))
+            rr = refine(batch.X0, batch.pmask, network_innovation(innov, prec.input(batch.img), prec), alpha=ev.alpha,
+                        t_max=ev.t_max, tol=ev.tol, callback=recorder)
+            t_cb = recorder.seconds
+            posesT = pose_from_field(batch.pmask, rr.X, obj.kpts_3d, batch.K_out, ev,
+                                     voting_generator(batch.X0.device, ev.seed, s0, ev.t_max))
             t_ref_end = time.perf_counter() - t_cb
-            sdT = _sd(rr.X, pmask, kpts_gt)
-            scoresT = [score_pose(q["R"], q["t"], *gts[b], K_src[b], obj) for b, q in enumerate(posesT)]
+            sdT = _sd(rr.X, batch.pmask, batch.kpts_gt)
+            scoresT = [score_pose(q["R"], q["t"], *batch.gts[b], batch.K_src[b], obj) for b, q in enumerate(posesT)]
             # PVNet's time plus the refinement's (the curve's extra voting at recorded t left out)
-            t_in = t_pv + (t_ref_end - t_ref) / len(samples)
+            t_in = t_pv + (t_ref_end - t_ref) / nb
             for t in sorted(record_ts):
                 # the callback ran at every t until all images stopped; later t keep the final state
-                sds, scores, _ = curve_batch.get(t, (sdT, scoresT, posesT))
+                sds, scores, _ = recorder.at.get(t, (sdT, scoresT, posesT))
                 curve["sd"][t] += [float(v) for v in sds]
                 curve["add_ok"][t] += [bool(sc["add_ok"]) for sc in scores]
                 curve["add"][t] += [sc["add"] for sc in scores]
-            for b, p in enumerate(posesT):
-                r = row(b, p, sdT[b], scoresT[b], t_in)
+            for b, r in enumerate(_rows(batch, posesT, sdT, scoresT, t_in)):
                 r.update(iterations=int(rr.iterations[b]), converged=bool(rr.converged[b]))
                 res_in.append(r)
         if overlay_dir is not None and len(overlays) < ev.overlays:
-            for b in range(len(samples)):
+            for b in range(nb):
                 if len(overlays) >= ev.overlays:
                     break
-                src = srcs[b] if srcs is not None else read_image(infos[b]["rgb"])
-                if innov is not None:
-                    steps = [(t, curve_batch.get(t, (None, None, posesT))[2][b]) for t in overlay_ts]
+                src = batch.srcs[b] if batch.srcs is not None else read_image(batch.infos[b]["rgb"])
+                if recorder is not None:
+                    steps = [(t, recorder.at.get(t, (None, None, posesT))[2][b]) for t in overlay_ts]
                 else:
                     steps = [(0, poses0[b])]
-                overlays.append({"image": src, "K": K_src[b], "gt": gts[b], "steps": steps,
-                                 "kpts": [(t, transform_points(np.linalg.inv(A2[b]), q["kpts_2d"]))
+                overlays.append({"image": src, "K": batch.K_src[b], "gt": batch.gts[b], "steps": steps,
+                                 "kpts": [(t, transform_points(np.linalg.inv(batch.A2[b]), q["kpts_2d"]))
                                           for t, q in steps],
-                                 "kpts_gt": infos[b]["kpts_2d"]})
-        bar.update(len(samples))
+                                 "kpts_gt": batch.infos[b]["kpts_2d"]})
+        bar.update(nb)
     bar.close()
     if overlay_dir is not None:
         from .report import write_overlays

@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Any, Mapping, Optional, Union
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from datagen.geometry import project_points
 
 from .errors import InnovcnnError
-from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
@@ -183,7 +184,7 @@ def is_symmetric(models_info_entry: Mapping[str, Any]) -> bool:
     return len(disc) > 0 or len(cont) > 0
 
 
-def check_units(pts, t: Optional[Union[np.ndarray, list]], diameter: float) -> None:
+def check_units(pts, t: np.ndarray | list | None, diameter: float) -> None:
     """Raise :class:`UnitsError` when model points, translation(s) and diameter obviously disagree in units.
 
     Catches the classic ADD = 0 bug (a metre mesh scored against mm poses, or a mm diameter against a metre

@@ -110,9 +110,9 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
     (a file, for one object, or a runs folder). ``bop_results``: a folder for the BOP19 CSVs of PVNet
     (``pvnet_DATASET-SPLIT.csv``) and PVNet + Innovation (``pvnet-innov_...``); DATASET defaults to the
     data folder's name."""
+    from .config import min_visib
     from .evaluate import evaluate_object
     from .report import write_report
-    from .config import min_visib
     pv, inn, ev = load_sections(cfg, where)
     if ev.test_targets:
         ev.test_targets = str(resolve_path(cfg, ev.test_targets))
@@ -175,6 +175,7 @@ def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<p
     settings, all with the same PVNet and data, scored by the mean ADD(-S) over the evaluated objects (of the
     final model). Writes ``RUNS/report/ablation.{md,json}``."""
     from datagen.config import ConfigError, from_dict
+
     from .config import InnovTrainConfig
     from .evaluate import evaluate_object
     from .report import ablation_markdown, summarize
@@ -223,7 +224,9 @@ def _ddp_wait_group(device: str):
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
         return 0, None
     from datetime import timedelta
+
     import torch.distributed as dist
+
     from .train import _distributed, resolve_device
     rank, _, _ = _distributed(resolve_device(device))
     return rank, dist.new_group(backend="gloo", timeout=timedelta(hours=48))

@@ -18,7 +18,6 @@ not positive-definite covariance) are left out; fewer than 4 left raises :class:
 from __future__ import annotations
 
 import logging
-from typing import Optional
 
 import cv2
 import numpy as np
@@ -80,7 +79,7 @@ def solve_pnp(
     kpts_3d: np.ndarray,
     kpts_2d: np.ndarray,
     K: np.ndarray,
-    cov: Optional[np.ndarray] = None,
+    cov: np.ndarray | None = None,
     method: str = "uncertainty",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pose of the model from keypoint correspondences.

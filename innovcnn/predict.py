@@ -23,8 +23,7 @@ import torch
 from .augment import resize_affine, transform_points, warp_image
 from .config import EvaluateConfig
 from .data import jpeg_reduction, normalize_image, read_image
-from .evaluate import (EvaluationError, load_models, load_object_model, pose_from_field, pvnet_passes,
-                       voting_generator)
+from .evaluate import EvaluationError, load_models, load_object_model, pose_from_field, pvnet_passes, voting_generator
 from .fields import normalize_field
 from .refine import network_innovation, refine
 from .train import run_dir
@@ -144,8 +143,8 @@ class Predictor:
 def draw_prediction(image: np.ndarray, K: np.ndarray, estimates: list, objects: dict) -> np.ndarray:
     """BGR overlay at the image's own resolution: each estimate's projected 3D box (blue) and voted
     keypoints (crosses)."""
-    from datagen.inspection import box_corners, draw_box
     from datagen.geometry import project_points
+    from datagen.inspection import box_corners, draw_box
     img = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
     lw = max(1, round(img.shape[0] / 240))
     for e in estimates:

@@ -7,8 +7,8 @@ A callback sees every iteration (for SD and ADD(-S) against rho = alpha * t).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import torch
 from torch import Tensor

@@ -12,8 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datagen.inspection import box_corners, draw_box
 from datagen.geometry import project_points
+from datagen.inspection import box_corners, draw_box
 
 log = logging.getLogger(__name__)
 

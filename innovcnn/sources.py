@@ -28,6 +28,7 @@ from datagen.config import ConfigError
 
 from .data import DatasetError, PoseDataset
 from .errors import InnovcnnError
+from .selection import read_image_list
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +42,7 @@ _SOURCE_KEYS = ("root", "split", "weight", "image_lists")
 class TrainSource:
     """One training split: ``root`` the dataset folder (None: the pipeline's generated dataset), ``split`` the
     split folder's name, ``weight`` (> 0) its share of the samples, ``image_lists`` per object a file of the
-    image ids to use (:func:`innovcnn.evaluate.read_image_list`)."""
+    image ids to use (:func:`innovcnn.selection.read_image_list`)."""
     root: str | None
     split: str
     weight: float = 1.0
@@ -234,7 +235,6 @@ def training_sources(data_root: str | Path, obj_id: int, tc, run_folder: Path, f
         try:
             ids = None
             if lst is not None:
-                from .evaluate import read_image_list
                 ids = read_image_list(lst)
             parts.append(PoseDataset(r, splits=(s.split,), obj_id=obj_id, out_hw=(tc.height, tc.width),
                                      augment=aug, seed=tc.seed + i, with_vertex=False, zoom=tc.zoom,

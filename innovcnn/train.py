@@ -34,14 +34,14 @@ from datagen.files import atomic_write_bytes
 
 from .config import EvaluateConfig, InnovTrainConfig, PVNetTrainConfig, learning_rate
 from .data import DatasetError, PoseDataset
-from .sources import training_sources
+from .errors import InnovcnnError
 from .fields import normalize_field, vector_field_torch
 from .losses import innovation_loss, pvnet_loss
 from .nets.innovation import InnovationCNN
 from .nets.pvnet import PVNet
 from .nets.resnet import resolve_backbone_weights
 from .precision import Precision, resolve_precision
-from .errors import InnovcnnError
+from .sources import training_sources
 
 log = logging.getLogger(__name__)
 
@@ -324,9 +324,11 @@ class _Loader:
     def __init__(self, ds: PoseDataset, workers: int, pin: bool):
         self.ds, self.workers, self.sampler, self.dl = ds, workers, _EpochBatches(), None
         if workers > 0:
-            from torch.utils.data import DataLoader
-            from .data import worker_init_fn
             import multiprocessing as mp
+
+            from torch.utils.data import DataLoader
+
+            from .data import worker_init_fn
             # forkserver: a worker forked from this process after its OpenMP pool has run can deadlock in
             # its first torch call (seen here in worker_init_fn's set_num_threads)
             ctx = mp.get_context("forkserver") if "forkserver" in mp.get_all_start_methods() else None

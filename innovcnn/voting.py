@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Optional
 
 import torch
 
@@ -81,8 +80,8 @@ def _mask_pixels(mask: torch.Tensor, field: torch.Tensor):
     return lins, vals, counts, bad
 
 
-def _reasons(counts: torch.Tensor, bad: torch.Tensor, min_pixels: int) -> list[Optional[str]]:
-    reasons: list[Optional[str]] = []
+def _reasons(counts: torch.Tensor, bad: torch.Tensor, min_pixels: int) -> list[str | None]:
+    reasons: list[str | None] = []
     for n, nb in zip(counts.tolist(), bad.tolist()):
         if n == 0:
             reasons.append("empty mask")
@@ -95,7 +94,7 @@ def _reasons(counts: torch.Tensor, bad: torch.Tensor, min_pixels: int) -> list[O
     return reasons
 
 
-def voting_failures(mask: torch.Tensor, field: torch.Tensor, min_pixels: int = 2) -> list[Optional[str]]:
+def voting_failures(mask: torch.Tensor, field: torch.Tensor, min_pixels: int = 2) -> list[str | None]:
     """Why voting cannot run on each image of a batch.
 
     Args:
@@ -141,16 +140,16 @@ def ransac_voting(
     max_rounds: int = 20,
     confidence: float = 0.99,
     max_pixels: int = 3000,
-    refit_pixels: Optional[int] = None,
+    refit_pixels: int | None = None,
     min_pixels: int = 2,
     cov_min_ratio: float = 0.5,
     cov_floor: float = 1e-2,
     refine_iters: int = 5,
     refine_tol: float = 1e-2,
-    chunk_elems: Optional[int] = None,
-    generator: Optional[torch.Generator] = None,
-    seed: Optional[int] = None,
-    hyp_pairs: Optional[torch.Tensor] = None,
+    chunk_elems: int | None = None,
+    generator: torch.Generator | None = None,
+    seed: int | None = None,
+    hyp_pairs: torch.Tensor | None = None,
     return_info: bool = False,
 ):
     """Keypoints and their covariances by RANSAC voting.

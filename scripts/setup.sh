@@ -33,21 +33,25 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV" || { echo "setup: cannot create a venv; run: sudo apt-get install -y python3-venv" >&2; exit 1; }
 fi
 PIP="$VENV/bin/python -m pip"
+# the versions pip cannot resolve on its own, declared in pyproject.toml ([tool.innovcnn.setup])
+setup_pin() { sed -n "/^\[tool.innovcnn.setup\]/,/^\[/s/^$1 = \"\(.*\)\"/\1/p" pyproject.toml; }
+TORCH=$(setup_pin torch); PYOPENGL=$(setup_pin pyopengl)
+[ -n "$TORCH" ] && [ -n "$PYOPENGL" ] || { echo "setup: pyproject.toml lacks [tool.innovcnn.setup] torch / pyopengl" >&2; exit 1; }
 if ! "$VENV/bin/python" -c 'import torch' 2>/dev/null; then
   if command -v nvidia-smi >/dev/null && nvidia-smi -L >/dev/null 2>&1; then
     echo "setup: NVIDIA GPU found: installing the default (CUDA) torch build"
-    $PIP install -q "torch==2.13.0"
+    $PIP install -q "$TORCH"
   else
     echo "setup: no GPU: installing the CPU build of torch"
-    $PIP install -q --retries 0 --timeout 10 --index-url https://download.pytorch.org/whl/cpu "torch==2.13.0" 2>/dev/null \
-      || $PIP install -q "torch==2.13.0"
+    $PIP install -q --retries 0 --timeout 10 --index-url https://download.pytorch.org/whl/cpu "$TORCH" 2>/dev/null \
+      || $PIP install -q "$TORCH"
   fi
 fi
 stamp="$VENV/.installed-$(cat pyproject.toml | sha1sum | cut -c1-12)-$EXTRAS"
 if [ ! -e "$stamp" ]; then
   $PIP install -q -e ".[${EXTRAS}]"
   # pyrender pins PyOpenGL 3.1.0, which cannot load OSMesa; >= 3.1.4 works for EGL and OSMesa alike.
-  $PIP install -q "PyOpenGL>=3.1.4,<3.2" 2>&1 | { grep -v -e "dependency resolver" -e "requires PyOpenGL==3.1.0" || true; }
+  $PIP install -q "$PYOPENGL" 2>&1 | { grep -v -e "dependency resolver" -e "requires PyOpenGL==3.1.0" || true; }
   touch "$stamp"
 fi
 echo "setup: ready ($VENV)"

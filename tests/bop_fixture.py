@@ -13,8 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datagen.bop import (camera_entry, gt_entry, mask_path, mask_visib_path, rgb_path, scene_dir,
-                         write_json_atomic)
+from datagen.bop import camera_entry, gt_entry, mask_path, mask_visib_path, rgb_path, scene_dir, write_json_atomic
 
 __all__ = ["LINEMOD_K", "write_tiny_bop", "box_corners"]
 

@@ -5,8 +5,16 @@ import cv2
 import numpy as np
 import pytest
 
-from innovcnn.augment import (AugmentConfig, augment, color_jitter, reduced_grid, resize_affine, sample_affine,
-                              transform_points, warp_image)
+from innovcnn.augment import (
+    AugmentConfig,
+    augment,
+    color_jitter,
+    reduced_grid,
+    resize_affine,
+    sample_affine,
+    transform_points,
+    warp_image,
+)
 
 GEOM_ONLY = dict(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0, blur_prob=0.0)
 

@@ -7,7 +7,11 @@ import numpy as np
 import pytest
 
 from datagen.backgrounds import (
-    BackgroundError, FolderBackgrounds, ProceduralBackgrounds, background_source, image_size_from_header,
+    BackgroundError,
+    FolderBackgrounds,
+    ProceduralBackgrounds,
+    background_source,
+    image_size_from_header,
 )
 
 W, H = 640, 480

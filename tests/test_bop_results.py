@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 import yaml
-
 from bop_fixture import write_tiny_bop
+
 from innovcnn import metrics as M
 from innovcnn.bop_results import BopResultsError, read_bop19_csv, result_name, write_bop19_csv
 from innovcnn.cli import main as innovcnn_main

@@ -3,11 +3,11 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from gen_fixture import OBJECTS, small_config
 
 from datagen import bop
 from datagen.generate import generate
 from datagen.targets import vector_field
-from gen_fixture import OBJECTS, small_config
 from innovcnn.metrics import add
 from innovcnn.pnp import solve_pnp
 from innovcnn.voting import ransac_voting

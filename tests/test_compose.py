@@ -21,10 +21,10 @@ from datagen import bop, compose, context, writer
 from datagen.backgrounds import ProceduralBackgrounds
 from datagen.compose import BLEND_MODES, ComposeError, SourcePool, check_fuse_config, fuse, fused_frame
 from datagen.config import LINEMOD_K, ConfigError, FuseConfig, PipelineConfig, from_dict
-from datagen.generate import generate, image_rng
-from datagen.poses import random_rotation_within
 from datagen.frame import Frame, Instance
+from datagen.generate import generate, image_rng
 from datagen.geometry import bbox_obj, project_points
+from datagen.poses import random_rotation_within
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = sorted((ROOT / "assets" / "objects").glob("demo_0*.obj"))[:3]
@@ -608,6 +608,7 @@ def test_real_bop_split_as_source(fused_dataset, tmp_path):
 def test_bad_fuse_settings_fail_when_the_pipeline_loads(tmp_path):
     """The fusion settings are checked with the rest of the file, before anything is generated, naming it."""
     from gen_fixture import small_pipeline
+
     from datagen.config import load_pipeline
     p = small_pipeline(tmp_path, fused=4, train_fuse={"blending": ["feather"]})
     with pytest.raises(ConfigError, match=rf"{p}: 'train_fuse.blending': unknown blending mode\(s\) \['feather'\]"):

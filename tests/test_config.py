@@ -85,6 +85,7 @@ def test_lighting_ranges_are_checked_when_the_pipeline_loads(tmp_path):
     in a worker); one range check serves every [min, max] setting."""
     import pytest
     from gen_fixture import small_pipeline
+
     from datagen.config import ConfigError, check_range, load_pipeline
     p = small_pipeline(tmp_path, render={"lighting": {"num_lights": [1, 2.5]}})
     with pytest.raises(ConfigError, match=rf"^{p}: 'render.lighting.num_lights' must be \[min, max\] of whole "

@@ -1,6 +1,5 @@
 """The shared_data fixture: a missing ../shared/data skips locally and fails under CI (no silent skips there)."""
 import pytest
-
 from conftest import shared_data_dir
 
 

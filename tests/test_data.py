@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from bop_fixture import LINEMOD_K, write_tiny_bop
 from torch.utils.data import DataLoader
 
-from bop_fixture import LINEMOD_K, write_tiny_bop
 from datagen.targets import vector_field
 from innovcnn.augment import AugmentConfig
 from innovcnn.data import IMAGENET_MEAN, IMAGENET_STD, DatasetError, PoseDataset, batch_vector_field

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-
 from bop_fixture import write_tiny_bop
+
 from innovcnn import train as T
 from innovcnn.train import load_checkpoint
 

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from gen_fixture import small_pipeline
 
 from datagen import render
-from datagen.pyrender_ext import gl_classes
 from datagen.config import LINEMOD_K, load_pipeline
 from datagen.generate import generate
-from gen_fixture import small_pipeline
+from datagen.pyrender_ext import gl_classes
 
 pytestmark = pytest.mark.gl
 

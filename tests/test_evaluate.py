@@ -4,10 +4,10 @@ import json
 
 import pytest
 import torch
-
 from bop_fixture import write_tiny_bop
+
 from innovcnn.config import EvaluateConfig, InnovTrainConfig, PVNetTrainConfig
-from innovcnn.evaluate import evaluate_object
+from innovcnn.evaluate import evaluate_models, evaluate_object, load_models, scored_samples
 from innovcnn.report import write_report
 from innovcnn.train import train
 
@@ -41,10 +41,23 @@ def test_shuffled_true_masks_change_nothing(trained):
     a = evaluate_object(data, 1, pv, ev, innov_ckpt=inn, progress=False)
     gen = torch.Generator().manual_seed(0)
 
-    def shuffled(sample):
-        m = sample["mask"]
-        return m[torch.randperm(m.shape[0], generator=gen)][:, torch.randperm(m.shape[1], generator=gen)]
-    b = evaluate_object(data, 1, pv, ev, innov_ckpt=inn, mask_override=shuffled, progress=False)
+    class ShuffledMasks:
+        """The scored samples with their true masks shuffled: inference never reads them."""
+
+        def __init__(self, ds):
+            self.ds = ds
+
+        def __getitem__(self, i):
+            s = self.ds[i]
+            m = s["mask"]
+            s["mask"] = m[torch.randperm(m.shape[0], generator=gen)][:, torch.randperm(m.shape[1], generator=gen)]
+            return s
+
+        def info(self, i):
+            return self.ds.info(i)
+    models = load_models(pv, ev, inn)
+    ds, order, obj = scored_samples(data, 1, models, ev)
+    b = evaluate_models(models, ShuffledMasks(ds), order, obj, ev, progress=False)
     assert _rows(a) == _rows(b)
     assert sum(r["reason"] != "empty mask" for r in a["pvnet"]) >= 1      # the comparison is not vacuous
     assert sum(r["add"] is not None for r in a["innov"]) >= 1

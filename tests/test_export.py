@@ -9,12 +9,12 @@ import cv2
 import numpy as np
 import pytest
 import trimesh
+from gen_fixture import small_config
 
 from datagen import bop
 from datagen.config import LINEMOD_K
 from datagen.export import ExportError, export_pvnet
 from datagen.generate import generate
-from gen_fixture import small_config
 
 pytestmark = pytest.mark.gl
 

@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from gen_fixture import OBJECTS, small_config, small_pipeline
 
 from datagen import bop
 from datagen.generate import GenerationError, generate, plan_shards
-from gen_fixture import OBJECTS, small_config, small_pipeline
 
 pytestmark = pytest.mark.gl
 
@@ -122,7 +122,7 @@ def test_shard_plan_covers_every_image_once(tmp_path):
     cfg = small_config(tmp_path, rendered=7, fused=5, test=3)
     seen = set()
     for sh in plan_shards(cfg):
-        for k, im in enumerate(sh.im_ids):
+        for k in range(len(sh.im_ids)):
             key = (sh.split, sh.obj_id, sh.first + k)
             assert key not in seen
             seen.add(key)

@@ -6,12 +6,12 @@ import shutil
 from pathlib import Path
 
 import pytest
+from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
 from datagen import cli
 from datagen.config import ConfigError, load_pipeline
 from datagen.generate import generate
 from datagen.mesh import MeshError, load_mesh
-from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
 CAM = SMALL_CAM
 TINY = dict(rendered=2, test=0, camera=CAM, poses={"distance_mm": [250.0, 400.0]},

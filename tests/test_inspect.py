@@ -7,11 +7,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
 from datagen import cli
 from datagen.config import load_pipeline
 from datagen.generate import generate
-from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
 pytestmark = pytest.mark.gl
 

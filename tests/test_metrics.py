@@ -8,7 +8,16 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from innovcnn.metrics import (
-    UnitsError, add, add_correct, add_s_auto, adds, check_units, is_symmetric, proj, proj_correct, state_distance,
+    UnitsError,
+    add,
+    add_correct,
+    add_s_auto,
+    adds,
+    check_units,
+    is_symmetric,
+    proj,
+    proj_correct,
+    state_distance,
 )
 
 K_LM = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])

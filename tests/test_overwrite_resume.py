@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 import yaml
+from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
 from datagen.config import load_pipeline
 from datagen.generate import GenerationError, generate
-from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
 pytestmark = pytest.mark.gl
 

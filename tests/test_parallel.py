@@ -20,13 +20,13 @@ from pathlib import Path
 
 import pytest
 import yaml
+from gen_fixture import small_pipeline
 
 from datagen import shards as shardmod
 from datagen import writer
-from datagen.cluster import ClusterError, DEFAULT_TIMEOUT_S, ENV_TIMEOUT, connect_timeout
+from datagen.cluster import DEFAULT_TIMEOUT_S, ENV_TIMEOUT, ClusterError, connect_timeout
 from datagen.config import LINEMOD_K, load_pipeline
 from datagen.generate import RUN_FILE, RUN_ONLY_KEYS, GenerationError, generate, plan_shards, run_shard
-from gen_fixture import small_pipeline
 
 pytestmark = pytest.mark.gl
 

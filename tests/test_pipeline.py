@@ -6,8 +6,8 @@ import sys
 
 import pytest
 import yaml
-
 from bop_fixture import write_tiny_bop
+
 from datagen.config import load_pipeline
 from innovcnn.pipeline import ablation_stage, evaluate_stage, runs_root, train_stage
 from innovcnn.train import load_checkpoint

@@ -9,9 +9,19 @@ from scipy.spatial.transform import Rotation
 
 from datagen.config import LINEMOD_K, PoseConfig
 from datagen.poses import (
-    PoseSamplingError, SceneGtPoseSampler, SpherePoseSampler, camera_rotation_to_pixel, homography_from_rotation,
-    inplane_rotation, load_scene_gt_poses, look_at_rotation, pose_sampler_from_config, random_inplane_rotation,
-    rotation_between, viewpoint_direction, visible_fraction,
+    PoseSamplingError,
+    SceneGtPoseSampler,
+    SpherePoseSampler,
+    camera_rotation_to_pixel,
+    homography_from_rotation,
+    inplane_rotation,
+    load_scene_gt_poses,
+    look_at_rotation,
+    pose_sampler_from_config,
+    random_inplane_rotation,
+    rotation_between,
+    viewpoint_direction,
+    visible_fraction,
 )
 
 K = np.array(LINEMOD_K)

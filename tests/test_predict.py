@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-
 from bop_fixture import LINEMOD_K, write_tiny_bop
+
 from innovcnn.bop_results import read_bop19_csv
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.config import EvaluateConfig, InnovTrainConfig, PVNetTrainConfig

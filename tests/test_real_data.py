@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 import torch
 import yaml
-
 from bop_fixture import write_downloaded_bop, write_tiny_bop
+
 from datagen.bop import load_json
 from datagen.config import ConfigError, load_pipeline
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.config import PVNetTrainConfig, load_sections
 from innovcnn.data import PoseDataset
-from innovcnn.evaluate import EvaluationError, read_image_list, target_indices
+from innovcnn.selection import SelectionError, read_image_list, target_indices
 from innovcnn.sources import MixedDataset, parse_train_sources, training_sources
 from innovcnn.train import _epoch_batches, load_checkpoint, train
 
@@ -190,11 +190,11 @@ def test_min_visib_fract_and_image_lists(datasets, tmp_path):
     assert got == sorted([(s, i) for s in (0, 1) for i in (1, 3)] * 2)
     bad = tmp_path / "bad.txt"
     bad.write_text("000001\nseven\n")
-    with pytest.raises(EvaluationError, match=r"bad.txt:2: 'seven' is not an image id"):
+    with pytest.raises(SelectionError, match=r"bad.txt:2: 'seven' is not an image id"):
         read_image_list(bad)
     missing = tmp_path / "missing.txt"
     missing.write_text("17\n")
-    with pytest.raises(EvaluationError, match=r"missing.txt: names image 17, which the split 'test'"):
+    with pytest.raises(SelectionError, match=r"missing.txt: names image 17, which the split 'test'"):
         target_indices(ds, 1, None, str(missing))
 
 

@@ -14,13 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from raster_reference import rasterize
 from scipy.spatial.transform import Rotation
 
 from datagen import render
 from datagen.config import LightingConfig, MaterialConfig
 from datagen.render import Light, Lighting, RendererError
-
-from raster_reference import rasterize
 
 pytestmark = pytest.mark.gl
 
@@ -413,6 +412,7 @@ def test_platform_that_cannot_start_gives_one_line_error(tmp_path):
 def test_the_pyrender_extension_refuses_another_pyrender_version():
     """The subclasses override pyrender 0.1.45's private API: another version is one line, not a wrong frame."""
     import types
+
     from datagen.pyrender_ext import PATCHED_PYRENDER, _check_version
     _check_version(types.SimpleNamespace(__version__=PATCHED_PYRENDER[0]))
     with pytest.raises(RendererError, match=r"pyrender 0\.2\.0 is installed.*pip install pyrender==0\.1\.45"):

@@ -2,8 +2,8 @@
 import cv2
 import numpy as np
 
-from datagen.scenes import blend_over
 from datagen.geometry import mask_bbox
+from datagen.scenes import blend_over
 
 
 def reference_blend(fg, mask, bg, sigma):
@@ -16,7 +16,7 @@ def reference_blend(fg, mask, bg, sigma):
 def test_blend_matches_reference_and_keeps_renderer_black_out():
     rng = np.random.default_rng(0)
     H, W = 120, 160
-    for trial in range(30):
+    for _ in range(30):
         fg = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
         bg = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
         mask = np.zeros((H, W), bool)

@@ -25,9 +25,9 @@ import re
 import numpy as np
 import pytest
 import torch
+from bop_fixture import LINEMOD_K, write_tiny_bop
 
 import innovcnn.evaluate as evaluate_mod
-from bop_fixture import LINEMOD_K, write_tiny_bop
 from datagen.config import to_dict
 from innovcnn.config import EvaluateConfig, PVNetTrainConfig
 from innovcnn.data import PoseDataset

@@ -4,10 +4,10 @@ sees (every 10th file, sorted, is held out: datagen.context.background_sources).
 import cv2
 import numpy as np
 import pytest
+from gen_fixture import OBJECTS, small_config
 
 from datagen import bop
 from datagen.generate import generate
-from gen_fixture import OBJECTS, small_config
 
 pytestmark = pytest.mark.gl
 

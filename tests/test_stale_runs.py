@@ -3,8 +3,8 @@ again; a truncated checkpoint names the file and the way out; ablation variant n
 folder."""
 import pytest
 import yaml
-
 from bop_fixture import write_tiny_bop
+
 from datagen.config import ConfigError, load_pipeline
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.pipeline import ablation_stage

@@ -3,8 +3,8 @@ import dataclasses
 
 import pytest
 import torch
-
 from bop_fixture import write_tiny_bop
+
 from innovcnn.config import InnovTrainConfig, PVNetTrainConfig, learning_rate
 from innovcnn.train import TrainError, load_checkpoint, train
 

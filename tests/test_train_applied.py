@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from bop_fixture import write_tiny_bop
 
 import innovcnn.train as train_mod
-from bop_fixture import write_tiny_bop
 from innovcnn.config import InnovTrainConfig, PVNetTrainConfig
 from innovcnn.fields import vector_field_torch
 from innovcnn.losses import masked_smooth_l1

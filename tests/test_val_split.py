@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from gen_fixture import small_config, small_pipeline
 
 from datagen import bop
 from datagen.backgrounds import FolderBackgrounds, ProceduralBackgrounds
@@ -14,7 +15,6 @@ from datagen.cli import build_parser, load_config_with_flags
 from datagen.context import build_context
 from datagen.generate import SPLIT_CODES, GenerationError, generate, image_rng, plan_shards
 from datagen.inspection import inspect_dataset
-from gen_fixture import small_config, small_pipeline
 
 K_SMALL = [[143.1, 0.0, 80.0], [0.0, 143.4, 60.0], [0.0, 0.0, 1.0]]
 # 160x120 for speed; one light per image, so that an image's bytes do not depend on what this process rendered

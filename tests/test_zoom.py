@@ -5,8 +5,8 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-
 from bop_fixture import write_tiny_bop
+
 from datagen.targets import vector_field
 from innovcnn.augment import AugmentConfig, mask_box, transform_points, warp_image, warp_mask, zoom_affine
 from innovcnn.config import EvaluateConfig, ZoomConfig

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import logging
 import os
-from pathlib import Path
 from collections.abc import Mapping
+from pathlib import Path
 
 import torch
 from torch import Tensor, nn
