@@ -26,11 +26,11 @@ sys.path.insert(0, str(ROOT))
 from datagen.cli import setup_logging  # noqa: E402
 from datagen.config import load_pipeline, to_dict  # noqa: E402
 from datagen.generate import generate  # noqa: E402
+from innovcnn.checkpoints import run_dir  # noqa: E402
 from innovcnn.config import load_sections  # noqa: E402
 from innovcnn.evaluate import evaluate_object  # noqa: E402
 from innovcnn.pipeline import evaluate_stage, object_ids, runs_root, train_stage  # noqa: E402
 from innovcnn.report import summarize  # noqa: E402
-from innovcnn.train import run_dir  # noqa: E402
 
 
 def _f(v, nd=2):

@@ -108,7 +108,7 @@ def _proc_cpu(pids) -> float:
 def _trainer_loader_rate(ds: PoseDataset, workers: int, batch: int, samples: int) -> tuple[float, float, int]:
     """(wall-clock samples/s, samples per worker CPU-second, bytes a batch) of the trainer's loader over
     ``samples`` samples, after one warm-up epoch (workers started, page cache warm)."""
-    from innovcnn.train import _epoch_batches, _Loader
+    from innovcnn.loader import _epoch_batches, _Loader
     ds.with_vertex = False
     loader = _Loader(ds, workers, pin=False)
     nb = max(1, samples // batch)

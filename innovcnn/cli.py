@@ -29,7 +29,7 @@ def cmd_train(args) -> int:
     from .pipeline import runs_root, train_stage
     cfg = _load(args)
     if args.restart and args.resume:
-        from .train import TrainError
+        from .errors import TrainError
         raise TrainError("--restart and --resume exclude each other")
     summary = train_stage(cfg, args.model, Path(cfg.output), runs_root(cfg, args.out), resume=args.resume,
                           device=args.device, where=args.pipeline, progress=not args.quiet, restart=args.restart)

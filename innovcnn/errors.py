@@ -4,8 +4,12 @@ all and prints one line."""
 
 from __future__ import annotations
 
-__all__ = ["InnovcnnError"]
+__all__ = ["InnovcnnError", "TrainError"]
 
 
 class InnovcnnError(ValueError):
     """Bad input, data, checkpoint or device; the message is one line naming what is at fault."""
+
+
+class TrainError(InnovcnnError):
+    """Training cannot start: bad data, bad checkpoint, unavailable device. One-line message."""

@@ -26,6 +26,7 @@ from datagen import bop
 
 from . import metrics as M
 from .augment import transform_points, warp_image, zoom_affine
+from .checkpoints import load_checkpoint, model_from_checkpoint, resolve_device
 from .config import EvaluateConfig, min_visib
 from .data import DatasetError, PoseDataset, normalize_image, read_image
 from .errors import InnovcnnError
@@ -34,7 +35,6 @@ from .pnp import PnPError, solve_pnp
 from .precision import resolve_precision
 from .refine import network_innovation, refine
 from .selection import target_indices
-from .train import load_checkpoint, model_from_checkpoint, resolve_device
 from .voting import ransac_voting
 
 log = logging.getLogger(__name__)

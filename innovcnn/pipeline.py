@@ -88,7 +88,7 @@ def clear_run(rdir: Path) -> None:
 def check_run_matches(rdir: Path, tc, data: Path) -> None:
     """Refuse a finished run whose settings or data differ from ``tc`` and ``data`` (the keys that change the
     model: everything but :data:`innovcnn.train.RUN_NEUTRAL_KEYS`), naming the keys and the way out."""
-    from .train import config_differences, data_digest
+    from .checkpoints import config_differences, data_digest
     try:
         rec = yaml.safe_load((rdir / "config.yaml").read_text()) or {}
     except (OSError, yaml.YAMLError):
@@ -227,7 +227,8 @@ def _ddp_wait_group(device: str):
 
     import torch.distributed as dist
 
-    from .train import _distributed, resolve_device
+    from .checkpoints import resolve_device
+    from .loader import _distributed
     rank, _, _ = _distributed(resolve_device(device))
     return rank, dist.new_group(backend="gloo", timeout=timedelta(hours=48))
 

@@ -21,12 +21,12 @@ import numpy as np
 import torch
 
 from .augment import resize_affine, transform_points, warp_image
+from .checkpoints import run_dir
 from .config import EvaluateConfig
 from .data import jpeg_reduction, normalize_image, read_image
 from .evaluate import EvaluationError, load_models, load_object_model, pose_from_field, pvnet_passes, voting_generator
 from .fields import normalize_field
 from .refine import network_innovation, refine
-from .train import run_dir
 
 log = logging.getLogger(__name__)
 

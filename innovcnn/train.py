@@ -15,12 +15,9 @@ the predicted innovation, detached (``update: predicted``) or with the true grad
 
 from __future__ import annotations
 
-import dataclasses
-import io
 import json
 import logging
 import math
-import os
 import time
 from pathlib import Path
 
@@ -30,15 +27,24 @@ import yaml
 from tqdm import tqdm
 
 from datagen.config import to_dict
-from datagen.files import atomic_write_bytes
 
-from .config import EvaluateConfig, InnovTrainConfig, PVNetTrainConfig, learning_rate
+from .checkpoints import (
+    RUN_NEUTRAL_KEYS,
+    build_model,
+    config_differences,
+    data_digest,
+    load_checkpoint,
+    model_from_checkpoint,
+    resolve_device,
+    run_dir,
+    save_checkpoint,
+)
+from .config import EvaluateConfig, InnovTrainConfig, learning_rate
 from .data import DatasetError, PoseDataset
-from .errors import InnovcnnError
+from .errors import TrainError
 from .fields import normalize_field, vector_field_torch
+from .loader import _barrier, _distributed, _epoch_batches, _Loader, _stack, ddp_batch_rule, loader_workers
 from .losses import innovation_loss, pvnet_loss
-from .nets.innovation import InnovationCNN
-from .nets.pvnet import PVNet
 from .nets.resnet import resolve_backbone_weights
 from .precision import Precision, resolve_precision
 from .sources import training_sources
@@ -46,122 +52,8 @@ from .sources import training_sources
 log = logging.getLogger(__name__)
 
 __all__ = ["TrainError", "resolve_device", "save_checkpoint", "load_checkpoint", "build_model", "train",
-           "run_dir", "pvnet_initial_state", "innov_step", "backward_step"]
-
-CKPT_VERSION = 1
-
-# settings that do not change the trained model: where it runs, how it is logged and validated
-RUN_NEUTRAL_KEYS = frozenset({"num_workers", "device", "log_every", "val_every", "val_every_steps", "val_images",
-                              "val_pose", "objects"})
-
-
-def config_differences(old: dict, new: dict) -> list[str]:
-    """Dotted keys whose values differ between two ``to_dict`` training configs (run-neutral keys aside)."""
-    out = []
-    for k in sorted(set(old) | set(new)):
-        if k in RUN_NEUTRAL_KEYS:
-            continue
-        a, b = old.get(k), new.get(k)
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += [f"{k}.{d}" for d in config_differences(a, b)]
-        elif a != b:
-            out.append(f"{k} {a!r} -> {b!r}")
-    return out
-
-
-def data_digest(root: str | Path) -> str | None:
-    """sha1 of what defines a datagen dataset's content in its ``dataset.yaml``: the resolved config, the seed
-    and the input digests (not the package versions, the output path or the worker settings); None for a
-    dataset without one (or one that cannot be read)."""
-    import hashlib
-    p = Path(root) / "dataset.yaml"
-    try:
-        meta = yaml.safe_load(p.read_text())
-    except (OSError, yaml.YAMLError):
-        return None
-    if not isinstance(meta, dict):
-        return None
-    conf = {k: v for k, v in (meta.get("config") or {}).items() if k not in ("output", "generate")}
-    key = {"config": conf, "seed": meta.get("seed"), "inputs": meta.get("inputs")}
-    return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
-
-
-class TrainError(InnovcnnError):
-    """Training cannot start: bad data, bad checkpoint, unavailable device. One-line message."""
-
-
-def resolve_device(name: str = "auto") -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise TrainError("device 'cuda' requested but torch sees no CUDA device")
-    return torch.device(name)
-
-
-def run_dir(out: str | Path, model: str, obj_id: int) -> Path:
-    return Path(out) / model / f"obj_{obj_id:06d}"
-
-
-# ---------------------------------------------------------------------------------------- checkpoints
-
-
-def save_checkpoint(path: Path, model: torch.nn.Module, optimizer, meta: dict, scaler=None) -> None:
-    """Atomic torch.save of {"model", "optimizer", "meta"} (and the AMP grad scaler's state, when there is
-    one); ``meta`` holds only plain types."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    net = model.module if hasattr(model, "module") else model
-    obj = {"format": "innovcnn-checkpoint", "version": CKPT_VERSION, "model": net.state_dict(),
-           "optimizer": optimizer.state_dict() if optimizer is not None else {}, "meta": meta}
-    if scaler is not None:
-        obj["scaler"] = scaler.state_dict()
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def load_checkpoint(path: str | Path, kind: str | None = None, map_location="cpu") -> dict:
-    """Load a checkpoint written by :func:`save_checkpoint` (``weights_only=True``); a missing, corrupt or
-    foreign file, or one of another model kind, raises :class:`TrainError` naming the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise TrainError(f"{path}: checkpoint not found")
-    try:
-        obj = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # torch raises several types for corrupt or unsafe files
-        raise TrainError(f"{path}: not a loadable checkpoint ({type(exc).__name__}: "
-                         f"{str(exc).splitlines()[0][:160] if str(exc) else ''})") from None
-    if not isinstance(obj, dict) or obj.get("format") != "innovcnn-checkpoint" or "model" not in obj:
-        raise TrainError(f"{path}: not an innovcnn checkpoint (a foreign file?)")
-    got = obj.get("meta", {}).get("kind")
-    if kind is not None and got != kind:
-        raise TrainError(f"{path}: checkpoint of a '{got}' model, expected '{kind}'")
-    return obj
-
-
-def build_model(kind: str, num_keypoints: int, tc) -> torch.nn.Module:
-    if kind == "pvnet":
-        return PVNet(num_keypoints=num_keypoints, width=tc.net_width)
-    return InnovationCNN(num_keypoints=num_keypoints, use_autoencoder=tc.autoencoder,
-                         coord_channels=tc.coord_channels, width=tc.net_width)
-
-
-def model_from_checkpoint(obj: dict, device: torch.device) -> torch.nn.Module:
-    """Rebuild the model a checkpoint describes and load its weights (strict)."""
-    meta = obj["meta"]
-    cls = PVNetTrainConfig if meta["kind"] == "pvnet" else InnovTrainConfig
-    fields = {f.name for f in dataclasses.fields(cls)}
-    tc = cls(**{k: v for k, v in meta["train_config"].items() if k in fields and k not in ("augment", "zoom")})
-    net = build_model(meta["kind"], int(meta["num_keypoints"]), tc)
-    try:
-        net.load_state_dict(obj["model"])
-    except RuntimeError as exc:
-        raise TrainError(f"checkpoint weights do not fit the model ({str(exc).splitlines()[0][:160]})") from None
-    return net.to(device).eval()
-
-
-# ------------------------------------------------------------------------------------------- steps
-
+           "run_dir", "pvnet_initial_state", "innov_step", "backward_step", "config_differences", "data_digest",
+           "RUN_NEUTRAL_KEYS", "model_from_checkpoint", "ddp_batch_rule", "loader_workers"]
 
 def pvnet_initial_state(pvnet: torch.nn.Module, img: torch.Tensor, mask: torch.Tensor | None = None,
                         prec: Precision | None = None):
@@ -233,126 +125,6 @@ def backward_step(loss, optimizer, scaler=None):
 
 
 # ------------------------------------------------------------------------------------------ driving
-
-
-def _distributed(dev: torch.device) -> tuple[int, int, torch.device]:
-    """(rank, world size, this rank's device) under torchrun (WORLD_SIZE > 1), else (0, 1, ``dev``). The device
-    asked for decides: NCCL and ``cuda:(LOCAL_RANK % device_count)`` for CUDA, gloo on the CPU."""
-    ws = int(os.environ.get("WORLD_SIZE", "1"))
-    if ws <= 1:
-        return 0, 1, dev
-    if dev.type == "cuda":
-        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) % max(torch.cuda.device_count(), 1))
-    if not torch.distributed.is_initialized():
-        if dev.type == "cuda":
-            torch.cuda.set_device(dev)
-        torch.distributed.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
-    return torch.distributed.get_rank(), ws, dev
-
-
-def ddp_batch_rule(tc, world: int) -> tuple[int, float]:
-    """(samples per rank per step, learning-rate factor) under ``world`` ranks (``tc.ddp_batch``,
-    ``tc.ddp_lr_scale``): ``global`` splits ``batch_size`` over the ranks (the learning rate unchanged);
-    ``per_rank`` gives each rank ``batch_size`` and scales the learning rate by 1, W or sqrt(W)."""
-    if world <= 1:
-        return tc.batch_size, 1.0
-    if tc.ddp_batch == "global":
-        if tc.batch_size % world:
-            raise TrainError(f"batch_size {tc.batch_size} is the global batch (ddp_batch: global) and must be a "
-                             f"multiple of the {world} ranks; or set ddp_batch: per_rank")
-        return tc.batch_size // world, 1.0
-    return tc.batch_size, {"none": 1.0, "linear": float(world), "sqrt": math.sqrt(world)}[tc.ddp_lr_scale]
-
-
-def loader_workers(num_workers: int) -> int:
-    """Loader processes for this rank: ``num_workers``, or for -1 the cores this process may use divided by
-    the ranks on this machine (``LOCAL_WORLD_SIZE``), less one for the rank itself, at least 1."""
-    if num_workers >= 0:
-        return num_workers
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1"))) - 1)
-
-
-def _barrier(world: int) -> None:
-    if world > 1:
-        torch.distributed.barrier()
-
-
-def _epoch_batches(n: int, batch: int, seed: int, epoch: int, rank: int, world: int,
-                   p: np.ndarray | None = None) -> list[np.ndarray]:
-    """The batches of an epoch: a permutation from (seed, epoch), this rank's share, full batches only
-    (a dataset smaller than a batch gives one short batch). Under DDP the permutation is padded by wrapping
-    round (as ``DistributedSampler`` does) so that every rank gets as many samples, hence as many batches.
-    With per-sample probabilities ``p`` (n,), n draws with replacement from (seed, epoch) replace the
-    permutation (weighted sources)."""
-    rng = np.random.default_rng([seed, epoch, 7])
-    perm = rng.permutation(n) if p is None else rng.choice(n, size=n, replace=True, p=p)
-    if world > 1 and n:
-        perm = np.resize(perm, -(-n // world) * world)
-    perm = perm[rank::world]
-    nb = len(perm) // batch
-    if nb == 0:
-        return [perm] if len(perm) else []
-    return [perm[i * batch:(i + 1) * batch] for i in range(nb)]
-
-
-def collate(samples: list) -> dict:
-    """Stack a list of samples' tensors into a batch (in the DataLoader workers, so that the main process
-    only pins and copies)."""
-    return {k: torch.stack([smp[k] for smp in samples]) for k in samples[0] if isinstance(samples[0][k], torch.Tensor)}
-
-
-class _EpochBatches:
-    """The batch sampler of a persistent DataLoader: the batches of the current epoch as lists of
-    (epoch, index) keys, so that workers started in an earlier epoch draw this epoch's augmentation."""
-
-    def __init__(self):
-        self.epoch, self.batches = 0, []
-
-    def __iter__(self):
-        for b in self.batches:
-            yield [(self.epoch, int(i)) for i in b]
-
-    def __len__(self) -> int:
-        return len(self.batches)
-
-
-class _Loader:
-    """Collated batches of given indices: in this process (``workers`` 0), or from one DataLoader whose
-    workers persist over epochs (pinned memory on CUDA)."""
-
-    def __init__(self, ds: PoseDataset, workers: int, pin: bool):
-        self.ds, self.workers, self.sampler, self.dl = ds, workers, _EpochBatches(), None
-        if workers > 0:
-            import multiprocessing as mp
-
-            from torch.utils.data import DataLoader
-
-            from .data import worker_init_fn
-            # forkserver: a worker forked from this process after its OpenMP pool has run can deadlock in
-            # its first torch call (seen here in worker_init_fn's set_num_threads)
-            ctx = mp.get_context("forkserver") if "forkserver" in mp.get_all_start_methods() else None
-            self.dl = DataLoader(ds, batch_sampler=self.sampler, num_workers=workers, collate_fn=collate,
-                                 worker_init_fn=worker_init_fn, persistent_workers=True, pin_memory=pin,
-                                 multiprocessing_context=ctx)
-
-    def epoch(self, epoch: int, batches: list):
-        """Iterate the collated ``batches`` (index arrays) of ``epoch``."""
-        self.sampler.epoch, self.sampler.batches = epoch, batches
-        if self.dl is None:
-            return (collate([self.ds[(epoch, int(i))] for i in b]) for b in batches)
-        return iter(self.dl)
-
-
-def _stack(samples, device: torch.device) -> dict:
-    """A batch (a list of samples, or a :func:`collate`'d dict) on ``device``; the vector-field target is
-    computed there from the augmented mask and keypoints (the loader leaves it out: it is most of a sample's
-    bytes)."""
-    batch = collate(samples) if isinstance(samples, list) else samples
-    b = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-    if "vertex" not in b:
-        b["vertex"] = vector_field_torch(b["mask"], b["kpts_2d"])
-    return b
 
 
 def _field_cosine(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> float:

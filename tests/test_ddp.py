@@ -1,6 +1,7 @@
 """DDP under torchrun (gloo on the CPU): validation at the last epoch, uneven shards, a crashing rank, and the
 backend following the device asked for."""
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -67,7 +68,8 @@ def test_the_global_batch_rule(ddp_data, tmp_path, rule, steps, lr):
 
 
 def test_global_batch_must_divide_over_the_ranks():
-    tc = T.PVNetTrainConfig(batch_size=6)
+    from innovcnn.config import PVNetTrainConfig
+    tc = PVNetTrainConfig(batch_size=6)
     assert T.ddp_batch_rule(tc, 1) == (6, 1.0) and T.ddp_batch_rule(tc, 2) == (3, 1.0)
     with pytest.raises(T.TrainError, match="multiple of the 4 ranks"):
         T.ddp_batch_rule(tc, 4)
@@ -146,11 +148,11 @@ def test_cpu_device_takes_gloo_even_when_cuda_exists(monkeypatch):
 
 
 def test_loader_workers_follow_the_cores_per_rank(monkeypatch):
-    monkeypatch.setattr(T.os, "sched_getaffinity", lambda pid: set(range(16)))
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(16)))
     monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
     assert T.loader_workers(3) == 3 and T.loader_workers(0) == 0
     assert T.loader_workers(-1) == 15
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
     assert T.loader_workers(-1) == 3
-    monkeypatch.setattr(T.os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
     assert T.loader_workers(-1) == 1

@@ -17,9 +17,10 @@ from datagen.config import ConfigError, load_pipeline
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.config import PVNetTrainConfig, load_sections
 from innovcnn.data import PoseDataset
+from innovcnn.loader import _epoch_batches
 from innovcnn.selection import SelectionError, read_image_list, target_indices
 from innovcnn.sources import MixedDataset, parse_train_sources, training_sources
-from innovcnn.train import _epoch_batches, load_checkpoint, train
+from innovcnn.train import load_checkpoint, train
 
 SEED = 5
 
