@@ -99,6 +99,13 @@ def cmd_generate(args) -> int:
     return 0
 
 
+def cmd_examples(args) -> int:
+    from .examples import copy_examples
+    for d in copy_examples(args.dest):
+        print(d)
+    return 0
+
+
 def cmd_inspect(args) -> int:
     from .inspection import SHEET_NAME, inspect_dataset
     sheet = args.sheet or (Path(args.out) / SHEET_NAME if args.out else None)
@@ -164,6 +171,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--overwrite", action="store_true",
                    help="replace the dataset in the output folder (only a folder datagen wrote)")
     g.set_defaults(fn=cmd_generate)
+
+    x = sub.add_parser("examples", help="copy the demo objects and pipelines into a folder (run them from there)")
+    x.add_argument("dest")
+    x.set_defaults(fn=cmd_examples)
 
     i = sub.add_parser("inspect", help="dataset summary, completeness and damage checks, a contact sheet PNG",
                        description="Counts, pose coverage and a contact sheet; the images, objects and splits "
