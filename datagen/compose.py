@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -54,11 +55,9 @@ from .blend import POISSON_MARGIN, paste, poisson_blend
 from .config import BLEND_MODES, FuseConfig, check_fuse_config
 from .frame import Frame, Instance
 from .fusion_source import (
-    DATASET_ROOT_KEY,
     ComposeError,
     SourceInstance,
     SourcePool,
-    dataset_root,
     get_pool,
     source_split_dir,
 )
@@ -69,7 +68,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["ComposeError", "BLEND_MODES", "check_fuse_config", "SourceInstance", "SourcePool", "Placement",
            "place_cutout", "poisson_blend", "FusedImage", "fuse", "fused_frame", "get_pool", "source_split_dir",
-           "dataset_root", "DATASET_ROOT_KEY", "MAX_TRIES", "POISSON_MARGIN"]
+           "MAX_TRIES", "POISSON_MARGIN"]
 
 #: placements drawn for one instance (truncation and visibility redraws together) before it is dropped
 MAX_TRIES = 20
@@ -155,10 +154,10 @@ class FusedImage:
     mode: str
 
 
-def fuse(ctx, rng: np.random.Generator) -> FusedImage:
+def fuse(ctx, rng: np.random.Generator, root: str | Path | None = None) -> FusedImage:
     """One fused image with its placements; see :func:`fused_frame`."""
     fc = ctx.cfg.train_fuse
-    pool = get_pool(ctx)
+    pool = get_pool(ctx, root)
     W, H = ctx.cfg.camera.width, ctx.cfg.camera.height
     out = ctx.backgrounds.sample(rng)
     if out.shape != (H, W, 3) or out.dtype != np.uint8:
@@ -196,17 +195,18 @@ def fuse(ctx, rng: np.random.Generator) -> FusedImage:
     return FusedImage(frame=frame, placements=placed, modes=modes, mode=mode)
 
 
-def fused_frame(ctx, rng: np.random.Generator) -> Frame:
+def fused_frame(ctx, rng: np.random.Generator, root: str | Path | None = None) -> Frame:
     """One fused image: cut-outs of the objects of the set (each at most once; all of them unless
     ``instances_per_image`` says otherwise) and ``distractors`` unannotated cut-outs, moved by exact camera
     rotations and pasted far to near over a random training background.
 
     Args: ctx: the process's :class:`datagen.context.GenContext`; rng: the image's generator (every draw
-    comes from it, so the frame depends on the seed and the source split alone).
+    comes from it, so the frame depends on the seed and the source split alone); root: the dataset being
+    generated, whose ``train_render`` is the default source (default ``ctx.cfg.output``).
     Returns: a :class:`datagen.frame.Frame`: rgb (H, W, 3) uint8 RGB, K = ctx.K (3, 3) px, depth None, and
     the annotated instances sorted by object id, each with its new pose (R_m2c (3, 3), t_m2c (3,) mm), full
     mask (H, W) bool (its warped cut-out within the image), visible mask (the full mask minus the full masks
     of every instance, distractors included, pasted over it), kpts_2d (K, 2) px and bbox_obj [x, y, w, h].
     Raises: :class:`ComposeError` for bad fusion settings or an unusable source split.
     """
-    return fuse(ctx, rng).frame
+    return fuse(ctx, rng, root).frame

@@ -220,10 +220,6 @@ _NOT_KEYS = {"base_dir"}
 # ----------------------------------------------------------------------------------------------- loading
 
 
-def _type_name(tp: Any) -> str:
-    return getattr(tp, "__name__", str(tp))
-
-
 def _check(value: Any, tp: Any, key: str, where: str) -> Any:
     origin = typing.get_origin(tp)
     if origin in (Union, types.UnionType):
@@ -367,6 +363,28 @@ def load_pipeline(path: str | Path) -> PipelineConfig:
     cfg.output = str(resolve_path(cfg, cfg.output))   # relative to the pipeline file, like every path in it
     validate(cfg, str(path))
     return cfg
+
+
+#: settings that do not change a byte of the dataset: how it is run, and innovcnn's sections (dotted keys; a
+#: key covers everything under it). Resume ignores them and the per-process context cache does not key on them.
+OUTPUT_NEUTRAL_KEYS = ("generate.workers", "generate.backend", "generate.scheduler", "output", "render.recreate_every",
+                       "pvnet", "innov", "evaluate", "ablation")
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    """A nested dict as {dotted key: leaf value}."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def output_neutral(key: str) -> bool:
+    """Whether a dotted key is, or lies under, one of :data:`OUTPUT_NEUTRAL_KEYS`."""
+    return any(key == r or key.startswith(r + ".") for r in OUTPUT_NEUTRAL_KEYS)
 
 
 #: the blending modes of fused images (:mod:`datagen.blend`)

@@ -17,7 +17,7 @@ from . import backgrounds as bgmod
 from . import keypoints as kpmod
 from . import mesh as meshmod
 from . import poses as posemod
-from .config import PipelineConfig, resolve_path, to_dict
+from .config import PipelineConfig, flatten, output_neutral, resolve_path, to_dict
 
 log = logging.getLogger(__name__)
 
@@ -28,13 +28,7 @@ _CONTEXTS: dict[str, GenContext] = {}
 
 def config_digest(cfg: PipelineConfig) -> str:
     """Digest of everything that determines the generated content (not workers or backend)."""
-    d = to_dict(cfg)
-    d.pop("generate", None)
-    d.pop("output", None)
-    d.pop("pvnet", None)
-    d.pop("innov", None)
-    d.pop("evaluate", None)
-    d.pop("ablation", None)
+    d = {k: v for k, v in flatten(to_dict(cfg)).items() if not output_neutral(k)}
     d["base_dir"] = cfg.base_dir
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -108,6 +102,11 @@ class GenContext:
     val_backgrounds: object = None                 # of the val split (val_background_source); None: test's
     cache: dict = field(default_factory=dict)      # per-process caches of later stages (e.g. fusion pool)
     _renderer: object = field(default=None, repr=False)
+
+    @property
+    def renderer_id(self) -> int | None:
+        """An id of the renderer this context has used (None when it has rendered nothing); starts nothing."""
+        return None if self._renderer is None else id(self._renderer)
 
     @property
     def renderer(self):

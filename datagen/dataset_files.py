@@ -15,7 +15,7 @@ import yaml
 
 from . import bop
 from . import mesh as meshmod
-from .config import PipelineConfig, to_dict
+from .config import OUTPUT_NEUTRAL_KEYS, PipelineConfig, flatten, output_neutral, to_dict
 from .context import load_objects
 from .files import atomic_write_text
 from .inputs import input_differences, input_digests
@@ -27,9 +27,7 @@ __all__ = ["RUN_ONLY_KEYS", "DATASET_ENTRIES", "config_differences", "resolved_c
 
 log = logging.getLogger(__name__)
 
-# keys that do not change a byte of the dataset: how it is run, and innovcnn's sections
-RUN_ONLY_KEYS = ("generate.workers", "generate.backend", "generate.scheduler", "output", "render.recreate_every",
-                 "pvnet", "innov", "evaluate", "ablation")
+RUN_ONLY_KEYS = OUTPUT_NEUTRAL_KEYS          # the config layer's list, under the name resume reports use
 # temporary names of the dataset-level files (atomic writes cut short by a kill)
 _OWN_TMP = ("dataset.yaml.tmp", "camera.json.tmp", "keypoints.json.tmp", RUN_FILE + ".tmp")
 # what a datagen run (and `datagen inspect`) writes at a dataset's root: all that --overwrite deletes
@@ -48,22 +46,10 @@ def _versions() -> dict:
     return out
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict) and v:
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def config_differences(old: dict, new: dict) -> list[str]:
     """Dotted keys whose values differ between two resolved configs (run-only keys ignored)."""
-    a, b = _flatten(old), _flatten(new)
-    keys = sorted(set(a) | set(b))
-    return [k for k in keys if not any(k == r or k.startswith(r + ".") for r in RUN_ONLY_KEYS)
-            and a.get(k) != b.get(k)]
+    a, b = flatten(old), flatten(new)
+    return [k for k in sorted(set(a) | set(b)) if not output_neutral(k) and a.get(k) != b.get(k)]
 
 
 def resolved_config(cfg: PipelineConfig) -> dict:

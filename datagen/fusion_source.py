@@ -24,11 +24,8 @@ from .geometry import project_points
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ComposeError", "SourceInstance", "Cutout", "SourcePool", "get_pool", "source_split_dir", "dataset_root",
-           "DATASET_ROOT_KEY"]
+__all__ = ["ComposeError", "SourceInstance", "Cutout", "SourcePool", "get_pool", "source_split_dir"]
 
-#: ``ctx.cache`` key of the dataset folder being generated (set by the shard runner); else ``cfg.output``
-DATASET_ROOT_KEY = "dataset_root"
 _POOL_KEY = "compose.pool"
 _SRC_PAD = 2                      # source crop margin (px) around the mask, for linear interpolation
 _DEFAULT_CACHE_MB = 256.0
@@ -242,26 +239,22 @@ class SourcePool:
                        box=(bx0, by0, bx1, by1))
 
 
-def dataset_root(ctx) -> Path:
-    """The dataset folder being generated: ``ctx.cache[DATASET_ROOT_KEY]`` when the shard runner set it,
-    else ``ctx.cfg.output``."""
-    return Path(ctx.cache.get(DATASET_ROOT_KEY) or ctx.cfg.output)
-
-
-def source_split_dir(ctx) -> Path:
-    """The folder of the fusion source split: ``<dataset root>/train_render`` for ``source: train_render``,
-    else the configured path (relative to the pipeline file's folder)."""
+def source_split_dir(ctx, root: str | Path | None = None) -> Path:
+    """The folder of the fusion source split: ``<root>/train_render`` for ``source: train_render`` (``root``
+    the dataset being generated, default ``ctx.cfg.output``), else the configured path (relative to the
+    pipeline file's folder)."""
     src = ctx.cfg.train_fuse.source
     if src == "train_render":
-        return dataset_root(ctx) / "train_render"
+        return Path(root if root is not None else ctx.cfg.output) / "train_render"
     return resolve_path(ctx.cfg, src)
 
 
-def get_pool(ctx) -> SourcePool:
-    """The process's :class:`SourcePool` for ``ctx`` (built at the first call for a given source folder; a
-    snapshot of the split at that time). Validates the fusion settings first."""
+def get_pool(ctx, root: str | Path | None = None) -> SourcePool:
+    """The process's :class:`SourcePool` for ``ctx`` and the dataset ``root`` being generated (built at the
+    first call for a given source folder; a snapshot of the split at that time). Validates the fusion
+    settings first."""
     fc = ctx.cfg.train_fuse
-    split = source_split_dir(ctx)
+    split = source_split_dir(ctx, root)
     key = (_POOL_KEY, str(Path(split).resolve()))
     pool = ctx.cache.get(key)
     if pool is None:

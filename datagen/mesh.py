@@ -133,16 +133,6 @@ class Mesh:
         """Largest distance between two vertices, mm (computed once; exact, see :func:`diameter`)."""
         return diameter(self.vertices)
 
-    @property
-    def bbox_min(self) -> np.ndarray:
-        """(3,) mm."""
-        return self.vertices.min(axis=0)
-
-    @property
-    def bbox_size(self) -> np.ndarray:
-        """(3,) mm."""
-        return self.vertices.max(axis=0) - self.vertices.min(axis=0)
-
 
 # ------------------------------------------------------------------------------------------------ loading
 

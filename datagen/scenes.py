@@ -94,13 +94,13 @@ def _multi_object_frame(ctx: GenContext, rng: np.random.Generator, backgrounds, 
     return Frame(rgb=rgb, K=ctx.K.copy(), instances=_instances(ctx, poses, out), depth=out.depth)
 
 
-def test_frame(ctx: GenContext, rng: np.random.Generator, obj_id: int | None = None, max_tries: int = 50) -> Frame:
+def test_frame(ctx: GenContext, rng: np.random.Generator, max_tries: int = 50) -> Frame:
     """Every object of the set once, each at a fresh pose, rendered together (true occlusion) over a
     test background. Poses whose bounding spheres intersect are redrawn, so objects never interpenetrate."""
     return _multi_object_frame(ctx, rng, ctx.test_backgrounds, max_tries)
 
 
-def val_frame(ctx: GenContext, rng: np.random.Generator, obj_id: int | None = None, max_tries: int = 50) -> Frame:
+def val_frame(ctx: GenContext, rng: np.random.Generator, max_tries: int = 50) -> Frame:
     """A frame of the val split: made as :func:`test_frame` (the same draws from ``rng``), over a val
     background (``ctx.val_backgrounds``: the test split's held-out photos, or a procedural pool of its own)."""
     bg = ctx.val_backgrounds if ctx.val_backgrounds is not None else ctx.test_backgrounds

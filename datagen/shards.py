@@ -152,12 +152,7 @@ def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
         os.environ.setdefault("DATAGEN_RENDER_SLOT", str(slot))
     t0 = time.perf_counter()
     root = Path(root)
-    ctx = get_context(cfg)
-    try:
-        from .compose import DATASET_ROOT_KEY
-        ctx.cache[DATASET_ROOT_KEY] = str(root)   # the context is shared by configs differing in output only
-    except ImportError:
-        pass
+    ctx = get_context(cfg)        # shared by configs differing in their output only: the root is passed on
     maker = frame_makers()[shard.split]
     tmp = tmp_scene_dir(root, shard.split, shard.scene_id)
     entries = {}
@@ -169,7 +164,12 @@ def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
         for k, im_id in enumerate(shard.im_ids):
             index = shard.first + k
             rng = image_rng(cfg.seed, shard.obj_id, shard.split, index)
-            frame = maker(ctx, rng, shard.obj_id) if shard.split in PER_OBJECT_SPLITS else maker(ctx, rng)
+            if shard.split in PER_OBJECT_SPLITS:
+                frame = maker(ctx, rng, shard.obj_id)
+            elif shard.split == "train_fuse":       # cuts out of this dataset's rendered split
+                frame = maker(ctx, rng, root=root)
+            else:
+                frame = maker(ctx, rng)
             if time.monotonic() - checked > _OWNER_CHECK_S:
                 check_owner(root, run_id)
                 checked = time.monotonic()
@@ -185,9 +185,8 @@ def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
         if exc.errno in DISK_FULL:
             raise disk_full_error(Path(exc.filename) if exc.filename else tmp, exc) from None
         raise
-    rend = ctx._renderer
     return ShardResult(shard, nbytes, time.perf_counter() - t0, os.getpid(), os.environ.get("LP_NUM_THREADS"),
-                       id(rend) if rend is not None else None)
+                       ctx.renderer_id)
 
 
 def finalize_scene(root: Path, split: str, scene_id: int, shards: list[Shard]) -> Path:

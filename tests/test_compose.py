@@ -225,9 +225,8 @@ def test_incomplete_rendered_split_is_refused(base, tmp_path):
     c.cfg.output = str(tmp_path / "ds")
     with pytest.raises(ComposeError, match="incomplete.*1 has 1 of 20 images"):
         compose.get_pool(c)
-    c.cache[compose.DATASET_ROOT_KEY] = str(tmp_path / "elsewhere")     # the shard runner's root wins
-    with pytest.raises(ComposeError, match="elsewhere"):
-        compose.get_pool(c)
+    with pytest.raises(ComposeError, match="elsewhere"):                # the root passed in wins
+        compose.get_pool(c, tmp_path / "elsewhere")
 
 
 # ------------------------------------------------------------------------------------------- geometry
