@@ -14,11 +14,11 @@ import numpy as np
 import yaml
 
 from . import bop
-from . import mesh as meshmod
 from .config import OUTPUT_NEUTRAL_KEYS, PipelineConfig, flatten, output_neutral, to_dict
 from .context import load_objects
 from .files import atomic_write_text
 from .inputs import input_differences, input_digests
+from .model_files import models_info_entry, write_bop_ply
 from .runlock import RUN_FILE, GenerationError
 from .shards import SPLIT_CODES
 
@@ -185,8 +185,8 @@ def write_dataset_files(cfg: PipelineConfig, out: Path, inputs: dict | None = No
     info, kps = {}, {}
     for o in cfg.objects:
         m = meshes[o.id]
-        meshmod.write_bop_ply(m, out / "models" / f"obj_{o.id:06d}.ply")
-        info[o.id] = meshmod.models_info_entry(m, o.symmetries_discrete, o.symmetries_continuous)
+        write_bop_ply(m, out / "models" / f"obj_{o.id:06d}.ply")
+        info[o.id] = models_info_entry(m, o.symmetries_discrete, o.symmetries_continuous)
         kps[o.id] = kpmod.keypoints_json(m.vertices, cfg.keypoints.num_fps, cfg.keypoints.include_center)
     bop.write_json_atomic(out / "models" / "models_info.json", info)
     bop.write_json_atomic(out / "keypoints.json", kps)

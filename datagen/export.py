@@ -27,6 +27,7 @@ from tqdm import tqdm
 from . import bop
 from . import mesh as meshmod
 from .config import DatagenError
+from .model_files import mesh_vertex_colors, write_ply
 
 log = logging.getLogger(__name__)
 
@@ -40,27 +41,8 @@ class ExportError(DatagenError, ValueError):
 def write_ply_metres(mesh: meshmod.Mesh, path: Path) -> None:
     """Binary PLY of ``mesh`` (vertices in mm) with vertices in metres: ``x y z`` float32, ``red green blue``
     uchar, triangle faces; the header says ``comment units m``."""
-    verts = np.asarray(mesh.vertices, np.float64) / 1000.0
-    faces = np.asarray(mesh.faces, np.int64)
-    colors = meshmod.mesh_vertex_colors(mesh)
-    vdt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    v = np.empty(len(verts), vdt)
-    for i, a in enumerate("xyz"):
-        v[a] = verts[:, i]
-    for i, a in enumerate(("red", "green", "blue")):
-        v[a] = colors[:, i]
-    fdt = np.dtype([("n", "u1"), ("i0", "<i4"), ("i1", "<i4"), ("i2", "<i4")])
-    f = np.empty(len(faces), fdt)
-    f["n"] = 3
-    f["i0"], f["i1"], f["i2"] = faces[:, 0], faces[:, 1], faces[:, 2]
-    header = ("ply\nformat binary_little_endian 1.0\ncomment units m\n"
-              f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-              f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
-    with open(path, "wb") as fh:
-        fh.write(header.encode("ascii"))
-        fh.write(v.tobytes())
-        fh.write(f.tobytes())
+    write_ply(path, np.asarray(mesh.vertices, np.float64) / 1000.0, np.asarray(mesh.faces, np.int64),
+              mesh_vertex_colors(mesh), units="m")
 
 
 def _check_inputs(root: Path, obj_id: int, out: Path, splits) -> tuple[Path, dict, list]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["project_points", "bbox_obj", "mask_bbox"]
+__all__ = ["project_points", "bbox_obj", "mask_bbox", "vertex_normals"]
 
 
 def project_points(pts_3d: np.ndarray, R_m2c: np.ndarray, t_m2c: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -35,3 +35,23 @@ def mask_bbox(mask: np.ndarray) -> list:
         return [-1, -1, -1, -1]
     x0, y0 = int(cols[0]), int(rows[0])
     return [x0, y0, int(cols[-1]) - x0 + 1, int(rows[-1]) - y0 + 1]
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, weld: bool = False, default=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Area-weighted vertex normals (V, 3) float32: the sum of the adjacent faces' cross products, normalised;
+    ``default`` where a vertex has none. With ``weld``, vertices at the same position (to 1e-6 mm) share one
+    normal (no shading seams where a mesh is split at UV seams)."""
+    vertices = np.asarray(vertices, np.float64)
+    if weld:
+        _, inverse = np.unique(np.round(vertices, 6), axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+    else:
+        inverse = np.arange(len(vertices))
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # length = 2 * area
+    acc = np.zeros((inverse.max() + 1 if len(inverse) else 0, 3))
+    for k in range(3):
+        np.add.at(acc, inverse[faces[:, k]], fn)
+    norm = np.linalg.norm(acc, axis=1, keepdims=True)
+    acc = np.where(norm > 0, acc / np.where(norm > 0, norm, 1.0), np.asarray(default, np.float64))
+    return acc[inverse].astype(np.float32)

@@ -31,11 +31,10 @@ from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.distance import cdist
 
 from .config import DatagenError
-from .files import atomic_write_bytes
 
 __all__ = [
-    "MeshError", "Mesh", "load_mesh", "diameter", "models_info_entry", "write_bop_ply", "sample_texture",
-    "mesh_vertex_colors", "mesh_input_files", "UNITS_TO_MM",
+    "MeshError", "Mesh", "load_mesh", "diameter", "sample_texture", "colors_to_unit", "mesh_input_files",
+    "UNITS_TO_MM",
 ]
 
 log = logging.getLogger(__name__)
@@ -214,6 +213,14 @@ def _check_geometry(path: Path, verts: np.ndarray, faces: np.ndarray) -> None:
         raise MeshError(f"{path}: a face refers to a vertex that does not exist")
 
 
+def colors_to_unit(c) -> np.ndarray:
+    """Colours of any common encoding (uint8 0..255, or floats in 0..1 or 0..255) -> float64 in 0..1."""
+    c = np.asarray(c)
+    if np.issubdtype(c.dtype, np.integer) or c.max(initial=0) > 1.0:
+        c = c.astype(np.float64) / 255.0
+    return np.clip(c.astype(np.float64), 0.0, 1.0)
+
+
 def _normalise_colors(vc) -> np.ndarray | None:
     """Vertex colours of any common encoding -> (N, 3) float32 in 0..1, or None."""
     if vc is None:
@@ -221,10 +228,7 @@ def _normalise_colors(vc) -> np.ndarray | None:
     vc = np.asarray(vc)
     if vc.ndim != 2 or vc.shape[1] < 3 or len(vc) == 0:
         return None
-    vc = vc[:, :3]
-    if np.issubdtype(vc.dtype, np.integer) or float(vc.max()) > 1.0:
-        vc = vc.astype(np.float64) / 255.0
-    return np.clip(vc, 0.0, 1.0).astype(np.float32)
+    return colors_to_unit(vc[:, :3]).astype(np.float32)
 
 
 def _image_to_rgb(img) -> np.ndarray:
@@ -441,120 +445,3 @@ def sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     c = (tex[ya, xa] * (1 - fx) * (1 - fy) + tex[ya, xb] * fx * (1 - fy)
          + tex[yb, xa] * (1 - fx) * fy + tex[yb, xb] * fx * fy)
     return (c / 255.0).astype(np.float32)
-
-
-# ------------------------------------------------------------------------------------------------ BOP
-
-
-def _as_points(mesh) -> np.ndarray:
-    return np.asarray(getattr(mesh, "vertices", mesh), dtype=np.float64).reshape(-1, 3)
-
-
-def models_info_entry(mesh, symmetries_discrete: Sequence = (), symmetries_continuous: Sequence = ()) -> dict:
-    """One BOP ``models_info.json`` entry.
-
-    Args:
-        mesh: :class:`Mesh` (or (N, 3) points), mm.
-        symmetries_discrete: BOP discrete symmetries, each a 4x4 (16 floats row-major, translation in mm)
-            rigid transform of the model frame onto itself.
-        symmetries_continuous: BOP continuous symmetries, each {"axis": [3], "offset": [3] mm}.
-    Returns:
-        {"diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z"} in mm (over the vertices),
-        plus "symmetries_discrete" / "symmetries_continuous" only when non-empty.
-    Raises:
-        MeshError: a symmetry of the wrong shape, or not a rigid transform / with a zero axis.
-    """
-    pts = _as_points(mesh)
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    diam = mesh.diameter if isinstance(mesh, Mesh) else diameter(pts)
-    entry = {"diameter": float(diam)}
-    for i, a in enumerate("xyz"):
-        entry[f"min_{a}"] = float(lo[i])
-    for i, a in enumerate("xyz"):
-        entry[f"size_{a}"] = float(hi[i] - lo[i])
-    where = getattr(mesh, "path", None) or "<mesh>"
-    disc = []
-    for j, s in enumerate(symmetries_discrete):
-        T = np.asarray(s, dtype=np.float64)
-        if T.size != 16:
-            raise MeshError(f"{where}: symmetries_discrete[{j}] must have 16 values (4x4), got {T.size}")
-        T = T.reshape(4, 4)
-        R = T[:3, :3]
-        if (not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4)
-                or np.linalg.det(R) < 0):
-            raise MeshError(f"{where}: symmetries_discrete[{j}] is not a rigid transform (rotation + mm)")
-        disc.append([float(v) for v in T.reshape(16)])
-    cont = []
-    for j, s in enumerate(symmetries_continuous):
-        try:
-            axis = np.asarray(s["axis"], dtype=np.float64).reshape(3)
-            offset = np.asarray(s.get("offset", [0.0, 0.0, 0.0]), dtype=np.float64).reshape(3)
-        except (KeyError, TypeError, ValueError, AttributeError):
-            raise MeshError(f"{where}: symmetries_continuous[{j}] must be {{'axis': [3], 'offset': [3]}}, "
-                            f"got {s!r}") from None
-        if np.linalg.norm(axis) == 0:
-            raise MeshError(f"{where}: symmetries_continuous[{j}] has a zero axis")
-        cont.append({"axis": [float(v) for v in axis], "offset": [float(v) for v in offset]})
-    if disc:
-        entry["symmetries_discrete"] = disc
-    if cont:
-        entry["symmetries_continuous"] = cont
-    return entry
-
-
-def _vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(N, 3) float32 unit normals, the area-weighted mean of the adjacent face normals (0 where none)."""
-    tri = verts[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
-    vn = np.zeros_like(verts)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
-    n = np.linalg.norm(vn, axis=1, keepdims=True)
-    return np.divide(vn, n, out=np.zeros_like(vn), where=n > 0).astype(np.float32)
-
-
-def mesh_vertex_colors(mesh: Mesh) -> np.ndarray:
-    """(N, 3) uint8 colours of the original vertices: vertex colours, else the texture at each vertex's UV,
-    else white."""
-    if mesh.vertex_colors is not None:
-        c = mesh.vertex_colors
-    elif mesh.texture is not None and mesh.uv is not None:
-        c = sample_texture(mesh.texture, mesh.uv)
-    else:
-        return np.full((len(mesh.vertices), 3), 255, np.uint8)
-    return np.clip(np.round(np.asarray(c, np.float64) * 255.0), 0, 255).astype(np.uint8)
-
-
-def write_bop_ply(mesh: Mesh, path: str | Path) -> Path:
-    """Write a BOP model PLY: binary little-endian, mm, the N original vertices in order.
-
-    Per vertex ``x y z nx ny nz`` (float32) and ``red green blue`` (uchar; see :func:`mesh_vertex_colors`),
-    then the faces (``list uchar int vertex_indices``). Written to a temporary file and renamed.
-    Returns:
-        ``path``.
-    """
-    path = Path(path)
-    verts = np.asarray(mesh.vertices, dtype=np.float64)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    vdt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
-                    ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    v = np.empty(len(verts), dtype=vdt)
-    normals = _vertex_normals(verts, faces)
-    colors = mesh_vertex_colors(mesh)
-    for i, a in enumerate("xyz"):
-        v[a] = verts[:, i]
-        v["n" + a] = normals[:, i]
-    for i, a in enumerate(("red", "green", "blue")):
-        v[a] = colors[:, i]
-    fdt = np.dtype([("n", "u1"), ("i0", "<i4"), ("i1", "<i4"), ("i2", "<i4")])
-    f = np.empty(len(faces), dtype=fdt)
-    f["n"] = 3
-    f["i0"], f["i1"], f["i2"] = faces[:, 0], faces[:, 1], faces[:, 2]
-    header = ("ply\nformat binary_little_endian 1.0\ncomment units mm\n"
-              f"element vertex {len(v)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property float nx\nproperty float ny\nproperty float nz\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-              f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
-    atomic_write_bytes(path, header.encode("ascii") + v.tobytes() + f.tobytes(), unique=True)
-    return path

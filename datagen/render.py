@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .geometry import vertex_normals
 from .gl import (
     _STATE,
     ENV_PLATFORM,
@@ -51,6 +52,7 @@ from .lighting import (
     sample_lighting,
     sample_material,
 )
+from .mesh import colors_to_unit
 from .pyrender_ext import gl_classes
 
 __all__ = [
@@ -88,28 +90,6 @@ def _linear_depth(d_buffer: np.ndarray, znear: float, zfar: float) -> np.ndarray
 
 def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
-def _colors01(c) -> np.ndarray:
-    c = np.asarray(c)
-    if np.issubdtype(c.dtype, np.integer) or c.max(initial=0) > 1.0:
-        c = c.astype(np.float64) / 255.0
-    return np.clip(c.astype(np.float64), 0.0, 1.0)
-
-
-def _welded_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals (V, 3) computed over vertices welded by position, so that vertices split
-    at UV seams get the same normal (no shading seams)."""
-    _, inverse = np.unique(np.round(vertices, 6), axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # length = 2 * area
-    acc = np.zeros((inverse.max() + 1, 3))
-    for k in range(3):
-        np.add.at(acc, inverse[faces[:, k]], fn)
-    norm = np.linalg.norm(acc, axis=1, keepdims=True)
-    acc = np.where(norm > 0, acc / np.where(norm > 0, norm, 1.0), np.array([0.0, 0.0, 1.0]))
-    return acc[inverse].astype(np.float32)
 
 
 @dataclass
@@ -159,7 +139,7 @@ def _object_data(pyrender, obj_id: int, mesh) -> _ObjectData:
         elif getattr(visual, "kind", None) == "vertex":
             vc = visual.vertex_colors
         if vc is not None and len(vc) == len(vertices):
-            rgb = _srgb_to_linear(_colors01(vc)[:, :3])
+            rgb = _srgb_to_linear(colors_to_unit(vc)[:, :3])
             color = np.hstack([rgb, np.ones((len(rgb), 1))]).astype(np.float32)
             base_color = np.ones(3)
         else:
@@ -167,9 +147,9 @@ def _object_data(pyrender, obj_id: int, mesh) -> _ObjectData:
             if getattr(visual, "kind", None) == "face":
                 main = np.asarray(visual.face_colors).mean(axis=0)
             if main is not None:
-                base_color = _srgb_to_linear(_colors01(np.asarray(main)[:3]))
+                base_color = _srgb_to_linear(colors_to_unit(np.asarray(main)[:3]))
     return _ObjectData(
-        positions=vertices.astype(np.float32), normals=_welded_vertex_normals(vertices, faces),
+        positions=vertices.astype(np.float32), normals=vertex_normals(vertices, faces, weld=True, default=(0.0, 0.0, 1.0)),
         indices=faces.astype(np.uint32), texcoord=texcoord, color=color, texture=texture,
         base_color=base_color)
 

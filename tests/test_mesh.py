@@ -9,16 +9,8 @@ import yaml
 from PIL import Image
 from scipy.spatial.distance import pdist
 
-from datagen.mesh import (
-    Mesh,
-    MeshError,
-    diameter,
-    load_mesh,
-    mesh_vertex_colors,
-    models_info_entry,
-    sample_texture,
-    write_bop_ply,
-)
+from datagen.mesh import Mesh, MeshError, diameter, load_mesh, sample_texture
+from datagen.model_files import mesh_vertex_colors, models_info_entry, write_bop_ply
 
 LM = {"ape": (1, 5841, 102.0987), "glue": (11, 7479, 175.8893)}  # BOP id, vertex count, diameter (mm)
 
