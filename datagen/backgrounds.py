@@ -18,7 +18,7 @@ import numpy as np
 from .config import DatagenError
 
 __all__ = ["BackgroundError", "IMAGE_EXTENSIONS", "FolderBackgrounds", "ProceduralBackgrounds",
-           "background_source", "image_size_from_header"]
+           "background_source", "image_size", "image_size_from_header"]
 
 logger = logging.getLogger(__name__)
 
@@ -36,6 +36,16 @@ def _check_size(width: int, height: int) -> tuple[int, int]:
 
 
 # ----------------------------------------------------------------------------------------------- headers
+
+
+def image_size(path: str | Path) -> tuple[int, int] | None:
+    """(width, height) of a JPEG or PNG file from its header (no decoding); None when unreadable or another
+    format."""
+    try:
+        with open(path, "rb") as f:
+            return image_size_from_header(f.read(1 << 16))
+    except OSError:
+        return None
 
 
 def image_size_from_header(data: bytes) -> tuple[int, int] | None:

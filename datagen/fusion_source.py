@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from . import bop
-from .backgrounds import image_size_from_header
+from .backgrounds import image_size
 from .config import DatagenError, check_fuse_config, resolve_path
 from .geometry import project_points
 
@@ -76,14 +76,6 @@ def _count_png(path: Path) -> int:
     if m is None:
         raise ComposeError(f"{path}: mask file missing or unreadable")
     return int(np.count_nonzero(m > 127))
-
-
-def _image_size(path: Path) -> tuple[int, int] | None:
-    try:
-        with open(path, "rb") as f:
-            return image_size_from_header(f.read(1 << 16))
-    except OSError:
-        return None
 
 
 class SourcePool:
@@ -181,7 +173,7 @@ class SourcePool:
         if not ins.mask_visib.is_file():
             raise ComposeError(f"{ins.mask_visib}: mask_visib file of a source instance is missing")
         if rec.scene_id not in sizes:
-            sizes[rec.scene_id] = _image_size(ins.mask_visib)
+            sizes[rec.scene_id] = image_size(ins.mask_visib)
         size = sizes[rec.scene_id]
         if size is None:
             raise ComposeError(f"{ins.mask_visib}: not a PNG or JPEG image")

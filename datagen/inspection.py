@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from . import bop
+from .backgrounds import image_size
 from .config import DatagenError
 from .files import atomic_write_bytes
 from .geometry import project_points
@@ -201,7 +202,7 @@ def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: 
                 problems.append(f"{split}: {len(recs)} of {want} images")
         if not recs:
             continue
-        W, H = size or _image_size(root, recs[0])
+        W, H = size or _image_size(recs[0])
         report["splits"][split] = _split_stats(recs, W, H)
     if not all_records and not ours:
         raise InspectError(f"{root}: no images in any of {', '.join(SPLITS)}")
@@ -214,12 +215,15 @@ def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: 
     return report
 
 
-def _image_size(root: Path, rec: bop.ImageRecord) -> tuple[int, int]:
+def _image_size(rec: bop.ImageRecord) -> tuple[int, int]:
     """(width, height) of a dataset without camera.json: that of an image."""
-    im = cv2.imread(str(rec.rgb))
-    if im is None:
-        raise InspectError(f"{rec.rgb}: unreadable image (and no camera.json gives the image size)")
-    return im.shape[1], im.shape[0]
+    size = image_size(rec.rgb)                # JPEG / PNG header; other formats are decoded
+    if size is None:
+        im = cv2.imread(str(rec.rgb), cv2.IMREAD_UNCHANGED)
+        if im is None:
+            raise InspectError(f"{rec.rgb}: unreadable image (and no camera.json gives the image size)")
+        size = (im.shape[1], im.shape[0])
+    return size
 
 
 def write_contact_sheet(records: list, info: dict, kpts: dict, path: Path, samples: int, seed: int,

@@ -204,7 +204,7 @@ def finalize_scene(root: Path, split: str, scene_id: int, shards: list[Shard]) -
         if exc.errno in DISK_FULL:
             raise disk_full_error(tmp, exc) from None
         raise
-    final = Path(root) / split / f"{scene_id:06d}"
+    final = bop.scene_dir(root, split, scene_id)
     os.replace(tmp, final)
     sweep_markers(final)
     return final
@@ -220,7 +220,7 @@ def scene_key(sh: Shard) -> tuple[str, int]:
 
 
 def final_dir(root: Path, key: tuple[str, int]) -> Path:
-    return Path(root) / key[0] / f"{key[1]:06d}"
+    return bop.scene_dir(root, key[0], key[1])
 
 
 def _scene_entries(scene: Path) -> dict[int, dict]:
