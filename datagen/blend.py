@@ -8,10 +8,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .config import BLEND_MODES, FuseConfig
+from .config import FuseConfig
 from .fusion_source import ComposeError, Cutout
 from .placement import Placement, warp_rgb
 from .poses import axis_angle_rotation
+from .validation import BLEND_MODES
 
 __all__ = ["BLEND_MODES", "POISSON_MARGIN", "poisson_blend", "paste"]
 

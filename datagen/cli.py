@@ -75,7 +75,8 @@ def cmd_keypoints(args) -> int:
 
 
 def load_config_with_flags(args):
-    from .config import load_pipeline, override, validate
+    from .config import load_pipeline, override
+    from .validation import validate
     cfg = load_pipeline(args.pipeline)
     out = getattr(args, "out", None)
     override(cfg, **{"output": str(Path(out).resolve()) if out else None, "seed": getattr(args, "seed", None),

@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from .blend import POISSON_MARGIN, paste, poisson_blend
-from .config import BLEND_MODES, FuseConfig, check_fuse_config
+from .config import FuseConfig
 from .frame import Frame, Instance
 from .fusion_source import (
     ComposeError,
@@ -63,6 +63,7 @@ from .fusion_source import (
 )
 from .geometry import bbox_obj, project_points
 from .placement import Placement, paste_order, place_cutout, visible_fractions
+from .validation import BLEND_MODES, check_fuse_config
 
 log = logging.getLogger(__name__)
 

@@ -19,8 +19,9 @@ import numpy as np
 
 from . import bop
 from .backgrounds import image_size
-from .config import DatagenError, check_fuse_config, resolve_path
+from .config import DatagenError, resolve_path
 from .geometry import project_points
+from .validation import check_fuse_config
 
 log = logging.getLogger(__name__)
 

@@ -61,7 +61,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, PipelineConfig, check_fuse_config, resolve_path
+from .config import ConfigError, PipelineConfig, resolve_path
 from .context import get_context
 from .dataset_files import (
     DATASET_ENTRIES,
@@ -94,6 +94,7 @@ from .shards import (
     sweep_markers,
     tmp_scene_dir,
 )
+from .validation import check_fuse_config
 
 log = logging.getLogger(__name__)
 

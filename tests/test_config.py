@@ -5,7 +5,8 @@ import sys
 import pytest
 import yaml
 
-from datagen.config import ConfigError, PipelineConfig, from_dict, load_pipeline, override, to_dict, validate
+from datagen.config import ConfigError, PipelineConfig, from_dict, load_pipeline, override, to_dict
+from datagen.validation import validate
 
 BASE = {"objects": [{"id": 1, "mesh": "obj.ply", "units": "mm"}]}
 

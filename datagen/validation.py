@@ -1,0 +1,181 @@
+"""The pipeline's value checks beyond the types :func:`datagen.config.from_dict` checks: counts, ranges,
+enumerations, the camera, the pose sampler and the fusion settings, all at load time (:func:`validate`, run by
+:func:`datagen.config.load_pipeline`), each error naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .config import (
+    MAX_IMAGE_SIDE,
+    MAX_SCENE_ID,
+    SCENES_PER_OBJECT,
+    ConfigError,
+    FuseConfig,
+    PipelineConfig,
+    PoseConfig,
+    RenderConfig,
+    _number,
+    check_range,
+    scene_count,
+)
+
+__all__ = ["BLEND_MODES", "check_fuse_config", "validate"]
+
+
+#: the blending modes of fused images (:mod:`datagen.blend`)
+BLEND_MODES = ("none", "gaussian", "box", "motion", "poisson")
+
+
+def check_fuse_config(cfg: FuseConfig, where: str = "<config>") -> None:
+    """Validate the fusion settings (``train_fuse`` section); raises :class:`ConfigError` naming the file and
+    the key (at load time, from :func:`validate`; again where fusion starts on a config built in code)."""
+    modes = cfg.blending
+    if not isinstance(modes, (list, tuple)) or not modes:
+        raise ConfigError(f"{where}: 'train_fuse.blending' must be a non-empty list of modes from {list(BLEND_MODES)}, "
+                           f"got {modes!r}")
+    bad = [m for m in modes if m not in BLEND_MODES]
+    if bad:
+        raise ConfigError(f"{where}: 'train_fuse.blending': unknown blending mode(s) {bad}; valid modes: "
+                           f"{', '.join(BLEND_MODES)}")
+    if cfg.on_low_visibility not in ("redraw", "drop"):
+        raise ConfigError(f"{where}: 'train_fuse.on_low_visibility' must be 'redraw' or 'drop', "
+                           f"got {cfg.on_low_visibility!r}")
+    for key, v, lo, hi in (("source_min_visib_fract", cfg.source_min_visib_fract, 0.0, 1.0),
+                           ("min_visible_fraction", cfg.min_visible_fraction, 0.0, 1.0),
+                           ("max_truncation", cfg.max_truncation, 0.0, 0.999),
+                           ("brightness", cfg.brightness, 0.0, 0.999), ("contrast", cfg.contrast, 0.0, 0.999),
+                           ("hue_deg", cfg.hue_deg, 0.0, 180.0), ("noise_std", cfg.noise_std, 0.0, 255.0)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
+            raise ConfigError(f"{where}: 'train_fuse.{key}' must be a number in [{lo}, {hi}], got {v!r}")
+    if isinstance(cfg.distractors, bool) or not isinstance(cfg.distractors, int) or cfg.distractors < 0:
+        raise ConfigError(f"{where}: 'train_fuse.distractors' must be an integer >= 0, got {cfg.distractors!r}")
+    lo, hi = check_range(cfg.instances_per_image, "train_fuse.instances_per_image", integer=True, where=where)
+    if (lo, hi) != (0, 0) and lo < 1:
+        raise ConfigError(f"{where}: 'train_fuse.instances_per_image' must be [0, 0] (all objects once) or "
+                           f"[min, max] with 1 <= min <= max, got {cfg.instances_per_image!r}")
+    if not isinstance(cfg.source, str) or not cfg.source.strip():
+        raise ConfigError(f"{where}: 'train_fuse.source' must be 'train_render' or a BOP split folder, got {cfg.source!r}")
+    if not isinstance(cfg.source_objects, list) or any(
+            isinstance(o, bool) or not isinstance(o, int) for o in cfg.source_objects):
+        raise ConfigError(f"{where}: 'train_fuse.source_objects' must be a list of object ids, got {cfg.source_objects!r}")
+
+
+def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
+    """Value checks beyond types: counts, ranges, enumerations."""
+    if not cfg.objects:
+        raise ConfigError(f"{where}: 'objects' must list at least one object")
+    check_fuse_config(cfg.train_fuse, where)
+    ids = [o.id for o in cfg.objects]
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"{where}: duplicate object id in 'objects': {ids}")
+    if cfg.seed < 0:
+        raise ConfigError(f"{where}: 'seed' must be an integer >= 0, got {cfg.seed}")
+    for i, o in enumerate(cfg.objects):
+        if o.id < 1:
+            raise ConfigError(f"{where}: 'objects[{i}].id' must be >= 1, got {o.id}")
+        if o.units not in (None, "mm", "m"):
+            raise ConfigError(f"{where}: 'objects[{i}].units' must be 'mm' or 'm', got {o.units!r}")
+    for key, n in (("train_render.count", cfg.train_render.count), ("train_fuse.count", cfg.train_fuse.count),
+                   ("test.count", cfg.test.count), ("val.count", cfg.val.count),
+                   ("backgrounds.procedural_pool", cfg.backgrounds.procedural_pool)):
+        if n < 0:
+            raise ConfigError(f"{where}: '{key}' must be >= 0, got {n}")
+    for key, n in (("camera.width", cfg.camera.width), ("camera.height", cfg.camera.height)):
+        if not 1 <= n <= MAX_IMAGE_SIDE:
+            raise ConfigError(f"{where}: '{key}' must be in [1, {MAX_IMAGE_SIDE}] pixels, got {n}")
+    _check_K(cfg.camera.K, where)
+    if cfg.keypoints.num_fps < 1:
+        raise ConfigError(f"{where}: 'keypoints.num_fps' must be >= 1")
+    if cfg.generate.workers < 1:
+        raise ConfigError(f"{where}: 'generate.workers' must be >= 1, got {cfg.generate.workers}")
+    if cfg.generate.shard_size < 1 or cfg.generate.scene_size < 1:
+        raise ConfigError(f"{where}: 'generate.shard_size' and 'generate.scene_size' must be >= 1")
+    if cfg.generate.scene_size % cfg.generate.shard_size:
+        raise ConfigError(f"{where}: 'generate.scene_size' must be a multiple of 'generate.shard_size'")
+    if cfg.generate.backend not in ("loky", "dask"):
+        raise ConfigError(f"{where}: 'generate.backend' must be 'loky' or 'dask', got {cfg.generate.backend!r}")
+    if cfg.render.platform not in (None, "egl", "osmesa"):
+        raise ConfigError(f"{where}: 'render.platform' must be 'egl' or 'osmesa', got {cfg.render.platform!r}")
+    if cfg.poses.sampler not in ("sphere", "scene_gt"):
+        raise ConfigError(f"{where}: 'poses.sampler' must be 'sphere' or 'scene_gt', got {cfg.poses.sampler!r}")
+    if cfg.poses.sampler == "scene_gt" and not cfg.poses.scene_gt:
+        raise ConfigError(f"{where}: 'poses.scene_gt' is required when 'poses.sampler' is 'scene_gt'")
+    if cfg.train_fuse.on_low_visibility not in ("redraw", "drop"):
+        raise ConfigError(f"{where}: 'train_fuse.on_low_visibility' must be 'redraw' or 'drop'")
+    if not 1 <= cfg.generate.jpeg_quality <= 100:
+        raise ConfigError(f"{where}: 'generate.jpeg_quality' must be in [1, 100], got {cfg.generate.jpeg_quality}")
+    _check_poses(cfg.poses, where)
+    _check_render(cfg.render, where)
+    _check_scene_numbering(cfg, where)
+    if cfg.train_fuse.count > 0 and cfg.train_fuse.source == "train_render" and cfg.train_render.count == 0:
+        raise ConfigError(f"{where}: 'train_fuse.count' is {cfg.train_fuse.count} but 'train_render.count' is 0: "
+                          f"fused images are cut out of the rendered split (train_fuse.source: train_render); "
+                          f"render some images or name another 'train_fuse.source'")
+
+
+def _check_K(K, where: str) -> None:
+    if (not isinstance(K, list) or len(K) != 3 or any(not isinstance(r, list) or len(r) != 3 for r in K)
+            or not all(_number(v) for r in K for v in r)):
+        raise ConfigError(f"{where}: 'camera.K' must be a 3x3 list of lists of numbers, got {K!r}")
+    if K[0][0] <= 0 or K[1][1] <= 0:
+        raise ConfigError(f"{where}: 'camera.K' must have focal lengths fx = K[0][0] and fy = K[1][1] > 0 "
+                          f"(pixels), got fx {K[0][0]}, fy {K[1][1]}")
+    if K[1][0] != 0 or K[2] != [0, 0, 1]:
+        raise ConfigError(f"{where}: 'camera.K' must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K}")
+
+
+def _check_poses(p: PoseConfig, where: str) -> None:
+    """The pose sampler's settings (datagen.poses checks them again when it builds the sampler)."""
+    check_range(p.distance_mm, "poses.distance_mm", 0.0, strict_lo=True, where=where)
+    check_range(p.elevation_deg, "poses.elevation_deg", -90.0, 90.0, where=where)
+    check_range(p.inplane_deg, "poses.inplane_deg", where=where)
+    w = p.center_window
+    if (not isinstance(w, list) or len(w) != 4 or not all(_number(v) for v in w)
+            or not (0 <= w[0] <= w[2] <= 1 and 0 <= w[1] <= w[3] <= 1)):
+        raise ConfigError(f"{where}: 'poses.center_window' must be [x0, y0, x1, y1] with 0 <= x0 <= x1 <= 1 and "
+                          f"0 <= y0 <= y1 <= 1, got {w!r}")
+    for key, v in (("poses.min_visible_fraction", p.min_visible_fraction),):
+        if not 0.0 <= v <= 1.0:
+            raise ConfigError(f"{where}: '{key}' must be in [0, 1], got {v}")
+    for key, v in (("poses.jitter_deg", p.jitter_deg), ("poses.jitter_mm", p.jitter_mm)):
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"{where}: '{key}' must be >= 0, got {v}")
+
+
+def _check_render(r: RenderConfig, where: str) -> None:
+    """Lighting and material ranges (datagen.render samples them per image, in the workers)."""
+    if not (math.isfinite(r.edge_blend_px) and r.edge_blend_px >= 0):
+        raise ConfigError(f"{where}: 'render.edge_blend_px' must be >= 0, got {r.edge_blend_px}")
+    if r.recreate_every is not None and r.recreate_every < 0:
+        raise ConfigError(f"{where}: 'render.recreate_every' must be >= 0, got {r.recreate_every}")
+    # the lighting and material ranges: checked when their configs are built (LightingConfig, MaterialConfig)
+
+
+def _check_scene_numbering(cfg: PipelineConfig, where: str) -> None:
+    """Scene folders are 6-digit numbers. The rendered split puts object o's scene n at o * 1000 + n, so it
+    needs object ids <= 999 and at most 1000 scenes per object; the other splits number scenes 0, 1, ...
+    Configs that would overflow or collide are refused here, before anything is rendered."""
+    g = cfg.generate
+    if cfg.train_render.count > 0:
+        for i, o in enumerate(cfg.objects):
+            if o.id * SCENES_PER_OBJECT > MAX_SCENE_ID:
+                raise ConfigError(
+                    f"{where}: 'objects[{i}].id' is {o.id}, but the rendered split puts object o's images in "
+                    f"6-digit scenes o * {SCENES_PER_OBJECT} + n, so object ids must be <= "
+                    f"{MAX_SCENE_ID // SCENES_PER_OBJECT} (renumber the object)")
+        n = scene_count(cfg.train_render.count, g.scene_size)
+        if n > SCENES_PER_OBJECT:
+            need = -(-cfg.train_render.count // SCENES_PER_OBJECT)
+            raise ConfigError(
+                f"{where}: 'train_render.count' {cfg.train_render.count} in scenes of 'generate.scene_size' "
+                f"{g.scene_size} gives {n} scenes per object, but object o's scenes are o * {SCENES_PER_OBJECT} + n "
+                f"(at most {SCENES_PER_OBJECT}, else they collide with the next object's); raise "
+                f"generate.scene_size to >= {need}")
+    for key in ("train_fuse", "test", "val"):
+        n = scene_count(getattr(cfg, key).count, g.scene_size)
+        if n - 1 > MAX_SCENE_ID:
+            raise ConfigError(f"{where}: '{key}.count' {getattr(cfg, key).count} in scenes of "
+                              f"'generate.scene_size' {g.scene_size} gives {n} scenes, more than 6-digit scene "
+                              f"ids allow; raise generate.scene_size")
