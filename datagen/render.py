@@ -28,11 +28,10 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import vertex_normals
 from .gl import (
     _STATE,
     ENV_PLATFORM,
@@ -43,6 +42,7 @@ from .gl import (
     available_backends,
     resolve_platform,
 )
+from .gpu_mesh import ObjectData, object_data
 from .lighting import (
     DEFAULT_MATERIAL,
     Light,
@@ -52,7 +52,6 @@ from .lighting import (
     sample_lighting,
     sample_material,
 )
-from .mesh import colors_to_unit
 from .pyrender_ext import gl_classes
 
 __all__ = [
@@ -84,74 +83,6 @@ def _linear_depth(d_buffer: np.ndarray, znear: float, zfar: float) -> np.ndarray
     d = d_buffer[drawn].astype(np.float64) / _DEPTH_MAX
     out[drawn] = znear * zfar / (zfar - d * (zfar - znear))
     return out
-
-
-
-
-def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
-@dataclass
-class _ObjectData:
-    """GPU-ready arrays of one object and its instance slots (one pyrender Mesh + Node per slot)."""
-
-    positions: np.ndarray                 # (V, 3) float32 mm
-    normals: np.ndarray                   # (V, 3) float32
-    indices: np.ndarray                   # (F, 3) uint32
-    texcoord: np.ndarray | None        # (V, 2) float32
-    color: np.ndarray | None           # (V, 4) float32 linear RGBA
-    texture: object                       # pyrender Texture or None
-    base_color: np.ndarray                # (3,) linear RGB
-    slots: list = field(default_factory=list)   # of (Mesh, Node, MetallicRoughnessMaterial)
-
-
-def _object_data(pyrender, obj_id: int, mesh) -> _ObjectData:
-    import trimesh
-
-    if not isinstance(mesh, trimesh.Trimesh):
-        raise RendererError(f"add_object({obj_id}): mesh must be a trimesh.Trimesh, got {type(mesh).__name__}")
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    if len(faces) == 0 or len(vertices) == 0:
-        raise RendererError(f"add_object({obj_id}): the mesh has no faces")
-    if not np.all(np.isfinite(vertices)):
-        raise RendererError(f"add_object({obj_id}): the mesh has non-finite vertices")
-    texcoord = color = texture = None
-    base_color = np.full(3, 0.7)
-    visual = mesh.visual
-    if getattr(visual, "kind", None) == "texture":
-        mat = getattr(visual, "material", None)
-        image = getattr(mat, "baseColorTexture", None)
-        if image is None:
-            image = getattr(mat, "image", None)
-        if image is not None and getattr(visual, "uv", None) is not None:
-            img = np.asarray(image.convert("RGB") if hasattr(image, "convert") else image)
-            if img.ndim == 2:
-                img = np.repeat(img[:, :, None], 3, axis=2)
-            texture = pyrender.Texture(source=np.ascontiguousarray(img[:, :, :3]), source_channels="RGB")
-            texcoord = np.asarray(visual.uv, dtype=np.float32)
-            base_color = np.ones(3)
-    if texture is None:
-        vc = None
-        if "color" in getattr(mesh, "vertex_attributes", {}):          # OBJ 'v x y z r g b' with UVs
-            vc = mesh.vertex_attributes["color"]
-        elif getattr(visual, "kind", None) == "vertex":
-            vc = visual.vertex_colors
-        if vc is not None and len(vc) == len(vertices):
-            rgb = _srgb_to_linear(colors_to_unit(vc)[:, :3])
-            color = np.hstack([rgb, np.ones((len(rgb), 1))]).astype(np.float32)
-            base_color = np.ones(3)
-        else:
-            main = getattr(getattr(visual, "material", None), "main_color", None)
-            if getattr(visual, "kind", None) == "face":
-                main = np.asarray(visual.face_colors).mean(axis=0)
-            if main is not None:
-                base_color = _srgb_to_linear(colors_to_unit(np.asarray(main)[:3]))
-    return _ObjectData(
-        positions=vertices.astype(np.float32), normals=vertex_normals(vertices, faces, weld=True, default=(0.0, 0.0, 1.0)),
-        indices=faces.astype(np.uint32), texcoord=texcoord, color=color, texture=texture,
-        base_color=base_color)
 
 
 # ----------------------------------------------------------------------------------------------- renderer
@@ -265,7 +196,7 @@ class Renderer:
         if isinstance(obj_id, bool) or not isinstance(obj_id, (int, np.integer)):
             raise RendererError(f"add_object: obj_id must be an int, got {obj_id!r}")
         obj_id = int(obj_id)
-        data = _object_data(self._pr, obj_id, mesh)
+        data = object_data(self._pr, obj_id, mesh)
         if obj_id in self._objects:
             for _, node, _ in self._objects[obj_id].slots:
                 self._scene.remove_node(node)
@@ -273,7 +204,7 @@ class Renderer:
         self._objects[obj_id] = data
         self._slot(data, 0)
 
-    def _slot(self, data: _ObjectData, k: int):
+    def _slot(self, data: ObjectData, k: int):
         """Instance slot ``k`` of an object: its own Mesh (own material) over the object's arrays."""
         while len(data.slots) <= k:
             pr = self._pr
@@ -321,7 +252,7 @@ class Renderer:
                 obj = pr.PointLight(color=light.color, intensity=light.intensity)
             self._light_nodes.append(self._scene.add(obj, pose=pose))
 
-    def _apply_material(self, data: _ObjectData, material, mat: dict | None):
+    def _apply_material(self, data: ObjectData, material, mat: dict | None):
         m = DEFAULT_MATERIAL if mat is None else mat
         unknown = set(m) - set(DEFAULT_MATERIAL)
         if unknown:
