@@ -202,6 +202,73 @@ def validate(kind: str, model, pvnet, data_root, obj_id: int, tc, dev: torch.dev
     return res
 
 
+def _training_data(data_root, obj_id: int, tc, rdir: Path, fps: tuple[int, bool], write: bool) -> tuple:
+    """(the training samples of ``obj_id``, the sources' note or None): ``tc.splits`` of the generated data,
+    or ``tc.train_sources`` (:func:`innovcnn.sources.training_sources`)."""
+    if tc.train_sources:
+        try:
+            return training_sources(data_root, obj_id, tc, rdir, fps, write=write)
+        except DatasetError as exc:
+            raise TrainError(str(exc)) from None
+    aug = tc.augment if tc.augment.enable else None
+    ds = PoseDataset(data_root, splits=tc.splits, obj_id=obj_id, out_hw=(tc.height, tc.width), augment=aug,
+                     seed=tc.seed, with_vertex=False, zoom=tc.zoom)
+    if len(ds) == 0:
+        raise TrainError(f"{data_root}: no samples of object {obj_id} in {tc.splits}")
+    return ds, None
+
+
+def _new_net(kind: str, K: int, tc) -> torch.nn.Module:
+    """A fresh net, with torchvision's ImageNet weights in its backbone when ``tc.backbone_weights`` says so."""
+    net = build_model(kind, K, tc)
+    if tc.backbone_weights:
+        try:
+            wpath = resolve_backbone_weights(tc.backbone_weights)
+            if kind == "pvnet":
+                net.encoder.load_torchvision_weights(wpath)
+            else:
+                net.load_torchvision_weights(wpath)
+        except (OSError, ValueError) as exc:
+            raise TrainError(f"{kind}.backbone_weights: {exc}") from None
+    return net
+
+
+def _restore(ckpt_path: Path, kind: str, obj_id: int, K: int, tc, net, optimizer) -> dict:
+    """Load an interrupted run's weights and optimiser into ``net`` and ``optimizer``; refuse other settings,
+    another object or keypoints, or a checkpoint that does not fit. Returns the checkpoint."""
+    try:
+        obj = load_checkpoint(ckpt_path, kind)
+    except TrainError as exc:
+        raise TrainError(f"{exc}; delete it or pass --restart to train from scratch") from None
+    m = obj["meta"]
+    diff = config_differences(m.get("train_config") or {}, to_dict(tc))
+    if diff:
+        raise TrainError(f"{ckpt_path}: cannot resume with other settings ({', '.join(diff)}); pass "
+                         f"--restart to train from scratch")
+    if int(m["num_keypoints"]) != K or int(m["obj_id"]) != obj_id:
+        raise TrainError(f"{ckpt_path}: checkpoint is for object {m['obj_id']} with {m['num_keypoints']} "
+                         f"keypoints; the data has object {obj_id} with {K}")
+    try:
+        net.load_state_dict(obj["model"])
+        optimizer.load_state_dict(obj["optimizer"])
+    except (RuntimeError, ValueError, KeyError) as exc:
+        raise TrainError(f"{ckpt_path}: does not fit this model ({str(exc).splitlines()[0][:160]})") from None
+    return obj
+
+
+def _frozen_pvnet(pvnet_ckpt, K: int, prec: Precision, dev: torch.device) -> torch.nn.Module:
+    """The frozen PVNet whose field is X(0) of Innovation training (``init: pvnet``), under ``prec``."""
+    if pvnet_ckpt is None:
+        raise TrainError("innov training with init: pvnet needs a PVNet checkpoint (--pvnet or the pvnet stage)")
+    pobj = load_checkpoint(pvnet_ckpt, "pvnet")
+    if int(pobj["meta"]["num_keypoints"]) != K:
+        raise TrainError(f"{pvnet_ckpt}: PVNet has {pobj['meta']['num_keypoints']} keypoints, the data {K}")
+    pvnet = prec.prepare(model_from_checkpoint(pobj, dev))
+    for p in pvnet.parameters():
+        p.requires_grad_(False)
+    return pvnet
+
+
 def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pipeline_dict: dict | None = None,
           resume: bool = False, device: str | None = None, pvnet_ckpt: str | Path | None = None,
           progress: bool = True, fps: tuple[int, bool] = (8, True)) -> dict:
@@ -223,29 +290,9 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     if ckpt_path.exists() and not resume:
         raise TrainError(f"{ckpt_path}: a run exists; pass --resume to continue it or choose another --out")
     torch.manual_seed(tc.seed)
-    aug = tc.augment if tc.augment.enable else None
-    sources_note = None
-    if tc.train_sources:
-        try:
-            ds, sources_note = training_sources(data_root, obj_id, tc, rdir, fps, write=rank == 0)
-        except DatasetError as exc:
-            raise TrainError(str(exc)) from None
-    else:
-        ds = PoseDataset(data_root, splits=tc.splits, obj_id=obj_id, out_hw=(tc.height, tc.width), augment=aug,
-                         seed=tc.seed, with_vertex=False, zoom=tc.zoom)
-    if len(ds) == 0:
-        raise TrainError(f"{data_root}: no samples of object {obj_id} in {tc.splits}")
+    ds, sources_note = _training_data(data_root, obj_id, tc, rdir, fps, write=rank == 0)
     K = ds.num_keypoints
-    net = build_model(kind, K, tc)
-    if tc.backbone_weights:
-        try:
-            wpath = resolve_backbone_weights(tc.backbone_weights)
-            if kind == "pvnet":
-                net.encoder.load_torchvision_weights(wpath)
-            else:
-                net.load_torchvision_weights(wpath)
-        except (OSError, ValueError) as exc:
-            raise TrainError(f"{kind}.backbone_weights: {exc}") from None
+    net = _new_net(kind, K, tc)
     prec = resolve_precision(tc.precision, dev, "auto" if tc.channels_last is None else tc.channels_last)
     net = prec.prepare(net.to(dev))
     optimizer = torch.optim.Adam(net.parameters(), lr=tc.lr)
@@ -253,41 +300,18 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     meta_base = {"kind": kind, "obj_id": int(obj_id), "num_keypoints": int(K), "train_config": to_dict(tc),
                  "pipeline": pipeline_dict or {}, "data_root": str(data_root),
                  "kpts_3d": np.asarray(ds.kpts_3d, np.float64).tolist()}
+    obj = None
     if resume and ckpt_path.exists():
-        try:
-            obj = load_checkpoint(ckpt_path, kind)
-        except TrainError as exc:
-            raise TrainError(f"{exc}; delete it or pass --restart to train from scratch") from None
+        obj = _restore(ckpt_path, kind, obj_id, K, tc, net, optimizer)
         m = obj["meta"]
-        diff = config_differences(m.get("train_config") or {}, to_dict(tc))
-        if diff:
-            raise TrainError(f"{ckpt_path}: cannot resume with other settings ({', '.join(diff)}); pass "
-                             f"--restart to train from scratch")
-        if int(m["num_keypoints"]) != K or int(m["obj_id"]) != obj_id:
-            raise TrainError(f"{ckpt_path}: checkpoint is for object {m['obj_id']} with {m['num_keypoints']} "
-                             f"keypoints; the data has object {obj_id} with {K}")
-        try:
-            net.load_state_dict(obj["model"])
-            optimizer.load_state_dict(obj["optimizer"])
-        except (RuntimeError, ValueError, KeyError) as exc:
-            raise TrainError(f"{ckpt_path}: does not fit this model ({str(exc).splitlines()[0][:160]})") from None
         epoch0, step, batch0 = int(m["epoch"]), int(m["step"]), int(m["batch_in_epoch"])
         log.info("resuming %s object %d at epoch %d, step %d", kind, obj_id, epoch0, step)
-    pvnet = None
-    if kind == "innov" and tc.init == "pvnet":
-        if pvnet_ckpt is None:
-            raise TrainError("innov training with init: pvnet needs a PVNet checkpoint (--pvnet or the pvnet stage)")
-        pobj = load_checkpoint(pvnet_ckpt, "pvnet")
-        if int(pobj["meta"]["num_keypoints"]) != K:
-            raise TrainError(f"{pvnet_ckpt}: PVNet has {pobj['meta']['num_keypoints']} keypoints, the data {K}")
-        pvnet = prec.prepare(model_from_checkpoint(pobj, dev))
-        for p in pvnet.parameters():
-            p.requires_grad_(False)
+    pvnet = _frozen_pvnet(pvnet_ckpt, K, prec, dev) if kind == "innov" and tc.init == "pvnet" else None
     model = net
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
     scaler = torch.amp.GradScaler("cuda") if prec.needs_scaler else None
-    if resume and ckpt_path.exists() and scaler is not None and obj.get("scaler"):
+    if obj is not None and scaler is not None and obj.get("scaler"):
         scaler.load_state_dict(obj["scaler"])
     log.info("%s object %d: %d samples, precision %s%s on %s", kind, obj_id, len(ds), prec.name,
              ", channels_last" if prec.channels_last else "", dev)
