@@ -16,7 +16,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Union
+from typing import Any, Literal, Union
 
 import yaml
 
@@ -138,7 +138,7 @@ class RenderConfig:
 
 @dataclass
 class PoseConfig:
-    sampler: str = "sphere"            # sphere | scene_gt
+    sampler: Literal["sphere", "scene_gt"] = "sphere"
     elevation_deg: list = field(default_factory=lambda: [-90.0, 90.0])
     inplane_deg: list = field(default_factory=lambda: [-180.0, 180.0])
     distance_mm: list = field(default_factory=lambda: [500.0, 1100.0])
@@ -170,7 +170,7 @@ class FuseConfig:
     source_min_visib_fract: float = 0.98  # cut-outs only from (nearly) whole source instances
     distractors: int = 0
     min_visible_fraction: float = 0.25
-    on_low_visibility: str = "redraw"  # redraw | drop
+    on_low_visibility: Literal["redraw", "drop"] = "redraw"
     max_truncation: float = 0.3
     blending: list = field(default_factory=lambda: ["none", "gaussian", "box", "motion", "poisson"])
     brightness: float = 0.2
@@ -183,7 +183,7 @@ class FuseConfig:
 @dataclass
 class GenerateConfig:
     workers: int = 2
-    backend: str = "loky"              # loky | dask
+    backend: Literal["loky", "dask"] = "loky"
     scheduler: str | None = None    # dask scheduler address; None: a LocalCluster
     shard_size: int = 250
     scene_size: int = 1000
@@ -222,6 +222,11 @@ _NOT_KEYS = {"base_dir"}
 
 def _check(value: Any, tp: Any, key: str, where: str) -> Any:
     origin = typing.get_origin(tp)
+    if origin is Literal:                 # a choice: one of the listed values
+        choices = typing.get_args(tp)
+        if value not in choices or isinstance(value, bool) != any(isinstance(c, bool) for c in choices):
+            raise ConfigError(f"{where}: '{key}' must be one of {', '.join(map(str, choices))}, got {value!r}")
+        return value
     if origin in (Union, types.UnionType):
         args = typing.get_args(tp)
         if value is None and type(None) in args:

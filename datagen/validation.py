@@ -94,16 +94,10 @@ def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
         raise ConfigError(f"{where}: 'generate.shard_size' and 'generate.scene_size' must be >= 1")
     if cfg.generate.scene_size % cfg.generate.shard_size:
         raise ConfigError(f"{where}: 'generate.scene_size' must be a multiple of 'generate.shard_size'")
-    if cfg.generate.backend not in ("loky", "dask"):
-        raise ConfigError(f"{where}: 'generate.backend' must be 'loky' or 'dask', got {cfg.generate.backend!r}")
     if cfg.render.platform not in (None, "egl", "osmesa"):
         raise ConfigError(f"{where}: 'render.platform' must be 'egl' or 'osmesa', got {cfg.render.platform!r}")
-    if cfg.poses.sampler not in ("sphere", "scene_gt"):
-        raise ConfigError(f"{where}: 'poses.sampler' must be 'sphere' or 'scene_gt', got {cfg.poses.sampler!r}")
     if cfg.poses.sampler == "scene_gt" and not cfg.poses.scene_gt:
         raise ConfigError(f"{where}: 'poses.scene_gt' is required when 'poses.sampler' is 'scene_gt'")
-    if cfg.train_fuse.on_low_visibility not in ("redraw", "drop"):
-        raise ConfigError(f"{where}: 'train_fuse.on_low_visibility' must be 'redraw' or 'drop'")
     if not 1 <= cfg.generate.jpeg_quality <= 100:
         raise ConfigError(f"{where}: 'generate.jpeg_quality' must be in [1, 100], got {cfg.generate.jpeg_quality}")
     _check_poses(cfg.poses, where)

@@ -12,12 +12,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from datagen.config import ConfigError, PipelineConfig, from_dict
 
 from .augment import AugmentConfig
-from .losses import LOSS_NORMS
-from .precision import PRECISIONS
 from .sources import parse_train_sources
 
 __all__ = ["PVNetTrainConfig", "InnovTrainConfig", "EvaluateConfig", "ZoomConfig", "load_sections",
@@ -49,7 +48,7 @@ class PVNetTrainConfig:
     lr: float = 1e-3
     # paper / step: x lr_gamma every lr_step epochs, floor lr_min; halve: x0.5 every lr_step epochs;
     # cosine: to lr_min over the run. With max_steps every schedule ends at lr_min at the last step.
-    lr_schedule: str = "halve"
+    lr_schedule: Literal["paper", "step", "halve", "cosine"] = "halve"
     lr_gamma: float = 0.85
     lr_step: int = 20
     lr_min: float = 1e-5
@@ -66,8 +65,8 @@ class PVNetTrainConfig:
     val_images: int = 64
     val_pose: bool = True              # validation also votes, solves PnP and scores ADD(-S) (PVNet)
     max_steps: int = 0                 # stop after this many optimiser steps in all (0: epochs decide)
-    device: str = "auto"               # auto | cpu | cuda
-    precision: str = "auto"            # auto | fp32 | bf16 | fp16 (autocast; losses and voting stay fp32)
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"   # autocast; losses and voting stay fp32
     channels_last: bool | None = None   # None: auto (on for CPU and CUDA)
     backbone_weights: str | None = None   # a torchvision resnet18 state_dict file, or imagenet (torch hub cache)
     seed: int = 0
@@ -76,10 +75,10 @@ class PVNetTrainConfig:
     # under DDP (torchrun): global: batch_size is the global batch, each of the W ranks takes batch_size / W
     # (the single-device recipe); per_rank: each rank takes batch_size (global batch x W, 1/W of the steps per
     # epoch) and the learning rate is scaled by ddp_lr_scale: none, linear (x W) or sqrt (x sqrt W)
-    ddp_batch: str = "global"
-    ddp_lr_scale: str = "none"
+    ddp_batch: Literal["global", "per_rank"] = "global"
+    ddp_lr_scale: Literal["none", "linear", "sqrt"] = "none"
     loss_beta: float = 1.0             # smooth-L1 transition of the field loss (0: L1)
-    loss_norm: str = "image"           # image: per-image mask normalisation; batch: over the batch (clean-pvnet)
+    loss_norm: Literal["image", "batch"] = "image"   # image: per-image mask normalisation; batch: clean-pvnet
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     zoom: ZoomConfig = field(default_factory=ZoomConfig)
 
@@ -88,15 +87,15 @@ class PVNetTrainConfig:
 class InnovTrainConfig(PVNetTrainConfig):
     epochs: int = 50
     batch_size: int = 64
-    lr_schedule: str = "paper"
+    lr_schedule: Literal["paper", "step", "halve", "cosine"] = "paper"
     lr_step: int = 10
-    init: str = "pvnet"                # pvnet: X(0) from the frozen PVNet; gt_noise: true field of noisy keypoints
+    init: Literal["pvnet", "gt_noise"] = "pvnet"   # X(0) from the frozen PVNet, or the true field of noisy kpts
     noise: float = 0.01                # gt_noise: keypoint noise as a fraction of the image diagonal
     T: int = 2                         # updates per batch
     alpha: float = 0.6                 # training step size
     gamma: float = 10.0                # weight of L_state
-    backprop: str = "each"             # each: one optimiser step per update; end: one per batch
-    update: str = "predicted"          # predicted: X <- X - alpha F (detached); true: X <- X - alpha (X - X_gt)
+    backprop: Literal["each", "end"] = "each"       # each: one optimiser step per update; end: one per batch
+    update: Literal["predicted", "true"] = "predicted"   # X <- X - alpha F (detached), or X - alpha (X - X_gt)
     autoencoder: bool = True           # the estimate autoencoder (ablation: false)
     coord_channels: bool = False
 
@@ -112,17 +111,17 @@ class EvaluateConfig:
     max_images: int = 0                # 0: all
     overlays: int = 8                  # overlay PNGs per object
     batch_size: int = 16
-    device: str = "auto"
+    device: Literal["auto", "cpu", "cuda"] = "auto"
     ransac_hyp: int = 128
     ransac_rounds: int = 20
     inlier_thresh: float = 0.99
-    pnp: str = "uncertainty"           # uncertainty | iterative | epnp
+    pnp: Literal["uncertainty", "iterative", "epnp"] = "uncertainty"
     seed: int = 0
     test_targets: str | None = None  # BOP test_targets_bop19.json for real splits
     data: dict | None = None        # {root, split}: the dataset scored (default: the generated one, `split`)
     min_visib_fract: float | None = None   # instances scored: visib_fract >= this (None: 0.1 with `data`, else 0)
     image_lists: dict = field(default_factory=dict)   # obj_id -> text file of the image ids scored (LINEMOD splits)
-    precision: str = "auto"            # of the networks at test time (voting and PnP stay fp32)
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"   # of the networks at test time
     zoom: bool = True                  # the zoomed second pass when the PVNet was trained with zoom.prob > 0
 
 
@@ -171,24 +170,12 @@ def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
     _check_evaluate_data(ev, cfg.base_dir, where)
     for name, c in (("pvnet", pv), ("innov", inn)):
         c.train_sources = parse_train_sources(c.train_sources, cfg.base_dir, where, f"{name}.train_sources")
-        if c.lr_schedule not in LR_SCHEDULES:
-            raise ConfigError(f"{where}: '{name}.lr_schedule' must be one of {', '.join(LR_SCHEDULES)}, "
-                              f"got {c.lr_schedule!r}")
-        if c.precision not in PRECISIONS:
-            raise ConfigError(f"{where}: '{name}.precision' must be one of {', '.join(PRECISIONS)}, "
-                              f"got {c.precision!r}")
         if not 0 <= c.zoom.prob <= 1 or not 0 < c.zoom.fill <= 1 or c.zoom.shift < 0 or \
                 len(c.zoom.fill_jitter) != 2 or not 0 < c.zoom.fill_jitter[0] <= c.zoom.fill_jitter[1]:
             raise ConfigError(f"{where}: '{name}.zoom' needs prob in [0, 1], fill in (0, 1], shift >= 0 and "
                               f"fill_jitter [min, max] with 0 < min <= max")
         if c.num_workers < -1:
             raise ConfigError(f"{where}: '{name}.num_workers' must be >= 0, or -1 for the cores per rank less one")
-        if c.ddp_batch not in ("global", "per_rank") or c.ddp_lr_scale not in ("none", "linear", "sqrt"):
-            raise ConfigError(f"{where}: '{name}.ddp_batch' must be global or per_rank and '{name}.ddp_lr_scale' "
-                              f"none, linear or sqrt, got {c.ddp_batch!r}, {c.ddp_lr_scale!r}")
-        if c.loss_norm not in LOSS_NORMS:
-            raise ConfigError(f"{where}: '{name}.loss_norm' must be one of {', '.join(LOSS_NORMS)}, "
-                              f"got {c.loss_norm!r}")
         if not c.loss_beta >= 0:
             raise ConfigError(f"{where}: '{name}.loss_beta' must be >= 0, got {c.loss_beta!r}")
         if c.lr_min <= 0 or c.lr_min > c.lr or c.warmup_steps < 0:
@@ -197,18 +184,8 @@ def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
             raise ConfigError(f"{where}: '{name}.height' and '{name}.width' must be positive multiples of 8")
         if c.batch_size < 1 or c.epochs < 1:
             raise ConfigError(f"{where}: '{name}.batch_size' and '{name}.epochs' must be >= 1")
-        if c.device not in ("auto", "cpu", "cuda"):
-            raise ConfigError(f"{where}: '{name}.device' must be auto, cpu or cuda, got {c.device!r}")
-    for key, val, ok in (("innov.init", inn.init, ("pvnet", "gt_noise")), ("innov.backprop", inn.backprop, ("each", "end")),
-                         ("innov.update", inn.update, ("predicted", "true")),
-                         ("evaluate.pnp", ev.pnp, ("uncertainty", "iterative", "epnp"))):
-        if val not in ok:
-            raise ConfigError(f"{where}: '{key}' must be one of {', '.join(ok)}, got {val!r}")
     if inn.T < 1:
         raise ConfigError(f"{where}: 'innov.T' must be >= 1")
-    if ev.precision not in PRECISIONS:
-        raise ConfigError(f"{where}: 'evaluate.precision' must be one of {', '.join(PRECISIONS)}, "
-                          f"got {ev.precision!r}")
     return pv, inn, ev
 
 

@@ -36,7 +36,7 @@ def test_defaults_and_round_trip(tmp_path):
     ({**BASE, "backgrounds": {"procedural_pool": -1}}, "'backgrounds.procedural_pool' must be >= 0"),
     ({"objects": [{"id": 1}]}, "missing required key 'objects[0].mesh'"),
     ({**BASE, "objects": [{"id": 1, "mesh": "a.ply", "units": "cm"}]}, "'objects[0].units' must be 'mm' or 'm'"),
-    ({**BASE, "generate": {"backend": "ray"}}, "'generate.backend' must be 'loky' or 'dask'"),
+    ({**BASE, "generate": {"backend": "ray"}}, "'generate.backend' must be one of loky, dask, got 'ray'"),
 ])
 def test_bad_config_names_key_and_file(tmp_path, data, needle):
     p = _write(tmp_path, data)
@@ -98,3 +98,16 @@ def test_lighting_ranges_are_checked_when_the_pipeline_loads(tmp_path):
     assert check_range([1, 3], "k", 0, 4, integer=True) == (1.0, 3.0)
     with pytest.raises(ConfigError, match="'k' must be"):
         check_range([3, 1], "k")
+
+
+def test_choices_are_typed_and_named_at_load(tmp_path):
+    """A choice setting (Literal-typed) outside its values fails in the typed loader, naming file and key."""
+    import pytest
+    from gen_fixture import small_pipeline
+    from innovcnn.config import load_sections
+    p = small_pipeline(tmp_path, pvnet={"loss_norm": "pixel"})
+    with pytest.raises(ConfigError, match=rf"^{p}: 'pvnet.loss_norm' must be one of image, batch, got 'pixel'$"):
+        load_sections(load_pipeline(p), str(p))
+    q = small_pipeline(tmp_path, name="q.yaml", poses={"sampler": "grid"})
+    with pytest.raises(ConfigError, match=rf"^{q}: 'poses.sampler' must be one of sphere, scene_gt, got 'grid'$"):
+        load_pipeline(q)
