@@ -104,6 +104,7 @@ def test_choices_are_typed_and_named_at_load(tmp_path):
     """A choice setting (Literal-typed) outside its values fails in the typed loader, naming file and key."""
     import pytest
     from gen_fixture import small_pipeline
+
     from innovcnn.config import load_sections
     p = small_pipeline(tmp_path, pvnet={"loss_norm": "pixel"})
     with pytest.raises(ConfigError, match=rf"^{p}: 'pvnet.loss_norm' must be one of image, batch, got 'pixel'$"):
