@@ -29,7 +29,7 @@ from datagen.bop import load_scene_gt
 from datagen.config import DatagenError, check_range
 
 __all__ = [
-    "PoseSamplingError", "PoseSample", "look_at_rotation", "inplane_rotation", "random_inplane_rotation",
+    "PoseSamplingError", "PoseSample", "look_at_rotation", "inplane_rotation",
     "rotation_between", "axis_angle_rotation", "random_rotation_within", "viewpoint_direction",
     "visible_fraction", "SpherePoseSampler", "SceneGtPoseSampler", "load_scene_gt_poses",
     "pose_sampler_from_config", "camera_rotation_to_pixel", "homography_from_rotation",
@@ -103,15 +103,6 @@ def inplane_rotation(angle_rad: float) -> np.ndarray:
     (x towards y)."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def random_inplane_rotation(angle_rad: float, rng: np.random.Generator | None = None) -> np.ndarray:
-    """In-plane rotation (3, 3) about the optical axis: by exactly ``angle_rad`` when ``rng`` is None, else by an
-    angle drawn uniformly in [-|angle_rad|, |angle_rad|] from ``rng``."""
-    if rng is None:
-        return inplane_rotation(angle_rad)
-    a = abs(float(angle_rad))
-    return inplane_rotation(rng.uniform(-a, a))
 
 
 def random_rotation_within(rng: np.random.Generator, max_angle_rad: float) -> np.ndarray:

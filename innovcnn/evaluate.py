@@ -128,7 +128,7 @@ def score_pose(R_est, t_est, R_gt, t_gt, K_src, obj: ObjectModel) -> dict:
     """ADD(-S) in mm and 2D projection in px (at the source camera K_src) with their thresholds."""
     if R_est is None:
         return {"add": None, "proj": None, "add_ok": False, "proj_ok": False}
-    err = (M.adds if obj.symmetric else M.add)(R_est, t_est, R_gt, t_gt, obj.pts)
+    err = M.add_s_auto(R_est, t_est, R_gt, t_gt, obj.pts, obj.symmetric)
     pj = M.proj(R_est, t_est, R_gt, t_gt, K_src, obj.pts)
     return {"add": float(err), "proj": float(pj), "add_ok": bool(M.add_correct(err, obj.diameter)),
             "proj_ok": bool(M.proj_correct(pj))}

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-__all__ = ["refine", "RefineResult", "innovation_norm", "network_innovation", "oracle_innovation"]
+__all__ = ["refine", "RefineResult", "innovation_norm", "network_innovation"]
 
 
 def innovation_norm(F: Tensor, mask: Tensor) -> Tensor:
@@ -40,13 +40,6 @@ def network_innovation(net: torch.nn.Module, img: Tensor, precision=None) -> Cal
             return net(img, X)["innov"].float()
         with precision.autocast():
             return net(img, precision.input(X))["innov"].float()
-    return F
-
-
-def oracle_innovation(X_gt: Tensor) -> Callable[[Tensor], Tensor]:
-    """The true gradient of Phi = 1/2 |X - X_gt|^2: F(X) = X - X_gt (for tests and upper bounds)."""
-    def F(X: Tensor) -> Tensor:
-        return X - X_gt
     return F
 
 

@@ -18,7 +18,6 @@ from datagen.poses import (
     load_scene_gt_poses,
     look_at_rotation,
     pose_sampler_from_config,
-    random_inplane_rotation,
     rotation_between,
     viewpoint_direction,
     visible_fraction,
@@ -87,9 +86,6 @@ def test_rotation_helpers_against_scipy():
     R = rotation_between([0, 0, 1], [0, 0, -1])
     assert is_rotation(R) and np.allclose(R @ [0, 0, 1], [0, 0, -1])
     np.testing.assert_allclose(inplane_rotation(0.3), Rotation.from_euler("z", 0.3).as_matrix(), atol=1e-15)
-    np.testing.assert_allclose(random_inplane_rotation(0.3), inplane_rotation(0.3))
-    R = random_inplane_rotation(0.2, np.random.default_rng(0))
-    assert is_rotation(R) and R[2, 2] == 1.0 and np.arccos(R[0, 0]) <= 0.2 + 1e-12
 
 
 def sphere(**kw):

@@ -10,7 +10,12 @@ from innovcnn.config import InnovTrainConfig
 from innovcnn.metrics import add, state_distance
 from innovcnn.nets.innovation import InnovationCNN
 from innovcnn.pnp import solve_pnp
-from innovcnn.refine import innovation_norm, oracle_innovation, refine
+from innovcnn.refine import innovation_norm, refine
+
+
+def oracle_innovation(X_gt):
+    """The true gradient of Phi = 1/2 |X - X_gt|^2: F(X) = X - X_gt."""
+    return lambda X: X - X_gt
 from innovcnn.train import innov_step
 from innovcnn.voting import ransac_voting
 
