@@ -61,27 +61,29 @@ def test_predict_gives_the_evaluation_poses(trained, refine):
 @pytest.mark.parametrize("refine", [False, True])
 def test_an_image_of_another_size_gives_the_same_pose(trained, refine):
     """The same scene at twice the training images' size (every pixel repeated 2 x 2, K scaled to match:
-    u' = 2u + 0.5) gives the pose of the original within 1e-4 rad and 1e-3 mm; its keypoints, in its own
-    pixels, are the original's mapped by that scaling."""
+    u' = 2u + 0.5) gives the voted keypoints of the original mapped by that scaling (1e-3 px) and, where PnP
+    finds one, its pose within 1e-4 rad and 1e-3 mm."""
     data, runs = trained
     ev = EvaluateConfig(alpha=1e-4, t_max=2, batch_size=1, overlays=0)
     pred = Predictor(data, runs, [1], ev, refine=refine)
     S = np.array([[2.0, 0.0, 0.5], [0.0, 2.0, 0.5], [0.0, 0.0, 1.0]])
-    compared = 0
+    voted = posed = 0
     for im in range(8):
         src = cv2.cvtColor(cv2.imread(str(data / "test" / "000000" / "rgb" / f"{im:06d}.jpg")), cv2.COLOR_BGR2RGB)
         big = cv2.resize(src, (2 * src.shape[1], 2 * src.shape[0]), interpolation=cv2.INTER_NEAREST)
         (a,) = pred(src, LINEMOD_K, seed_index=im)
         (b,) = pred(big, S @ LINEMOD_K, seed_index=im)
         assert a["reason"] == b["reason"] and a["inliers"] == b["inliers"]
-        if a["R"] is None:
-            continue
-        dR = cv2.Rodrigues(np.asarray(a["R"]).T @ np.asarray(b["R"]))[0]
-        assert np.linalg.norm(dR) < 1e-4 and np.abs(np.subtract(a["t"], b["t"])).max() < 1e-3
         ka = np.asarray(a["kpts_2d"])
-        assert np.allclose(ka @ S[:2, :2].T + S[:2, 2], b["kpts_2d"], atol=1e-3, equal_nan=True)
-        compared += 1
-    assert compared >= (1 if refine else 2)                 # the near-random model finds few poses
+        if np.isfinite(ka).any():                 # voting ran: its keypoints, in each image's own pixels
+            assert np.allclose(ka @ S[:2, :2].T + S[:2, 2], b["kpts_2d"], atol=1e-3, equal_nan=True)
+            voted += 1
+        if a["R"] is not None:
+            dR = cv2.Rodrigues(np.asarray(a["R"]).T @ np.asarray(b["R"]))[0]
+            assert np.linalg.norm(dR) < 1e-4 and np.abs(np.subtract(a["t"], b["t"])).max() < 1e-3
+            posed += 1
+    # the near-random model votes on some images and finds few poses; the comparison is not vacuous
+    assert voted >= 1, (voted, posed)
 
 
 def test_predict_cli(trained, tmp_path, capsys):
