@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 import yaml
 
+from datagen.config import flatten, output_neutral
 from datagen.files import atomic_write_bytes
 
 from .config import InnovTrainConfig, PVNetTrainConfig
@@ -48,9 +49,10 @@ def config_differences(old: dict, new: dict) -> list[str]:
 
 
 def data_digest(root: str | Path) -> str | None:
-    """sha1 of what defines a datagen dataset's content in its ``dataset.yaml``: the resolved config, the seed
-    and the input digests (not the package versions, the output path or the worker settings); None for a
-    dataset without one (or one that cannot be read)."""
+    """sha1 of what defines a datagen dataset's content in its ``dataset.yaml``: the resolved config less its
+    output-neutral keys (:data:`datagen.config.OUTPUT_NEUTRAL_KEYS`: the output path, the worker settings and
+    the training sections, which a later generation with other training settings rewrites), the seed and the
+    input digests (not the package versions); None for a dataset without one (or one that cannot be read)."""
     import hashlib
     p = Path(root) / "dataset.yaml"
     try:
@@ -59,7 +61,7 @@ def data_digest(root: str | Path) -> str | None:
         return None
     if not isinstance(meta, dict):
         return None
-    conf = {k: v for k, v in (meta.get("config") or {}).items() if k not in ("output", "generate")}
+    conf = {k: v for k, v in flatten(meta.get("config") or {}).items() if not output_neutral(k)}
     key = {"config": conf, "seed": meta.get("seed"), "inputs": meta.get("inputs")}
     return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
 

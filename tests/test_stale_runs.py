@@ -99,3 +99,18 @@ def test_one_error_base_class():
     from innovcnn.train import TrainError
     for cls in (BopResultsError, DatasetError, EvaluationError, UnitsError, WeightsUnavailable, PnPError, TrainError):
         assert issubclass(cls, InnovcnnError) and issubclass(cls, ValueError), cls
+
+
+def test_the_data_digest_ignores_the_training_sections(tmp_path):
+    """dataset.yaml records the whole pipeline; a generation run again with other training settings rewrites
+    it. Its digest (what a finished run is matched on) must follow the images, not the pvnet/innov sections."""
+    from innovcnn.checkpoints import data_digest
+
+    def digest(**config):
+        (tmp_path / "dataset.yaml").write_text(yaml.safe_dump({"seed": 1, "inputs": {"a": "x"}, "config": config}))
+        return data_digest(tmp_path)
+    base = digest(poses={"distance_mm": [300, 400]}, pvnet={"max_steps": 9000}, output="/a")
+    assert digest(poses={"distance_mm": [300, 400]}, pvnet={"max_steps": 5000}, output="/b") == base
+    assert digest(poses={"distance_mm": [300, 400]}, innov={"T": 3}, generate={"workers": 8}) == base
+    assert digest(poses={"distance_mm": [300, 500]}, pvnet={"max_steps": 9000}) != base
+    assert digest(poses={"distance_mm": [300, 400]}, generate={"jpeg_quality": 80}) != base
