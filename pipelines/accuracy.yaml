@@ -1,12 +1,13 @@
 # The CPU accuracy check of bench/accuracy.py: PVNet against PVNet + Innovation CNN on the occluded `test`
-# split, sized for this 2-core CPU (about 80 minutes of training). One object trained (the other two are in every
-# test image as occluders and in the fused training images); objects nearer the camera than LINEMOD, an
-# elevation band, milder augmentation. The levers (see README, "Accuracy on a CPU"): bf16 autocast and
-# channels_last (auto on a CPU with AMX / AVX-512 BF16), 12,000 training images of the object instead of
-# 1,600, a cosine schedule that reaches its floor at max_steps, and the zoomed second pass: 70% of the
-# training samples are crops around the object's box, and at test time PVNet runs again on such a crop
-# around its own first-pass mask. Settings are chosen on `val`; `test` is only reported. Paths are relative
-# to this file.
+# split, sized for a 2-core CPU. One object trained (the other two are in every test image as occluders and
+# in the fused training images); objects nearer the camera than LINEMOD, an elevation band, milder
+# augmentation. The levers (see README, "Accuracy on a CPU"): bf16 autocast and channels_last (auto on a CPU
+# with AMX / AVX-512 BF16; fp32 + channels_last elsewhere), 12,000 training images of the object, a cosine
+# schedule that reaches its floor at max_steps, the zoomed second pass (70% of the training samples are crops
+# around the object's box; at test time PVNet runs again on such a crop around its own first-pass mask), and
+# clean-pvnet's loss normalisation over the batch (loss_norm: batch, chosen on `val` against the per-image
+# normalisation: final val AUC 0.303 against 0.271). PVNet's 5,000 steps took 108-115 minutes on one AVX2
+# core in fp32. Settings are chosen on `val`; `test` is only reported. Paths are relative to this file.
 seed: 1
 output: ../out/accuracy
 camera:
@@ -31,6 +32,7 @@ val: {count: 200}
 test: {count: 300}
 generate: {workers: 2, scene_size: 200, shard_size: 50}
 pvnet:
+  loss_norm: batch
   max_steps: 5000
   batch_size: 16
   lr: 0.001
@@ -48,7 +50,7 @@ pvnet:
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
   zoom: {prob: 0.7, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
 innov:
-  max_steps: 800
+  max_steps: 300
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
@@ -58,7 +60,7 @@ innov:
   width: 128
   net_width: 0.5
   val_every: 0
-  val_every_steps: 200
+  val_every_steps: 100
   val_images: 64
   num_workers: 0
   objects: [1]
