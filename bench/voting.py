@@ -70,61 +70,12 @@ def make_batch(h: int, w: int, batch: int, seed: int):
 
 
 def refit_per_image(hyp, pts, vec, usable, tan_t, refine_iters, refine_tol, chunk_elems, early_exit=None):
-    """The refit before it was vectorised (the baseline of this benchmark): one image at a time, one host
-    synchronisation (``bool(live.any())``) per image, keypoint block and Gauss-Newton step."""
-    G, K, _, P = vec.shape
-    out = hyp.clone()
-    n_inl = torch.zeros((G, K), dtype=torch.long, device=hyp.device)
-    k_blk = max(1, chunk_elems // (4 * P))
-    for g in range(G):
-        px, py = pts[g, 0], pts[g, 1]
-        for k0 in range(0, K, k_blk):
-            ks = slice(k0, k0 + k_blk)
-            vx, vy = vec[g, ks, 0], vec[g, ks, 1]
-            k = vx.shape[0]
-            coef = V._wedge_coef(px, py, vx, vy, usable[g, ks], tan_t)  # (6, k, P)
-            # rows of sum(w n n^T) and sum(w n (n . p)), n = (-vy, vx) the normal: I - v v^T = n n^T
-            nrm = torch.stack([-vy, vx, torch.addcmul(vx * py, vy, px, value=-1.0)], 1)  # (k, 3, P)
-            lhs = torch.empty((k, 3, P), dtype=vx.dtype, device=vx.device)
-            x = hyp[g, ks]
-            live = torch.ones(k, dtype=torch.bool, device=x.device)
-            for it in range(refine_iters + 1):
-                hx, hy = x[:, 0:1], x[:, 1:2]
-                u = torch.addcmul(coef[2], coef[0], hx).addcmul_(coef[1], hy)  # inlier iff u > 0 and w > 0
-                w = torch.addcmul(coef[5], coef[3], hx).addcmul_(coef[4], hy)
-                wgt = torch.minimum(u, w).gt_(0)  # 1.0 on inliers, 0.0 elsewhere
-                cnt = wgt.sum(-1)
-                if it == 0:  # perpendicular least squares
-                    torch.mul(nrm[:, :2], wgt[:, None], out=lhs[:, :2])
-                    m = torch.bmm(lhs[:, :2], nrm.transpose(1, 2))  # (k, 2, 3): [A | b]
-                    a11, a12, a22, b1, b2 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1], m[:, 0, 2], m[:, 1, 2]
-                else:  # Gauss-Newton on e = tan(angle from v to x - p) = cross / dot, de/dx ~ (-dy, dx) / r^2
-                    # u + w = 2 tan_t dot(v, x - p) > 0 on inliers, w - u = 2 cross(v, x - p)
-                    torch.div((w - u).mul_(tan_t), u.add_(w).clamp_min_(1e-30), out=lhs[:, 2])
-                    dx, dy = hx - px, hy - py
-                    q = wgt.div_(torch.addcmul(dx * dx, dy, dy).clamp_min_(1e-12))  # inlier / r^2
-                    torch.mul(dy, q, out=lhs[:, 0]).neg_()
-                    torch.mul(dx, q, out=lhs[:, 1])
-                    m = torch.bmm(lhs[:, :2], lhs.transpose(1, 2))  # (k, 2, 3): [J^T J | J^T e]
-                    a11, a12, a22 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
-                    # x_new = x - H^-1 g, written as H x_new = H x - g to share the solve below
-                    b1 = a11 * x[:, 0] + a12 * x[:, 1] - m[:, 0, 2]
-                    b2 = a12 * x[:, 0] + a22 * x[:, 1] - m[:, 1, 2]
-                det = a11 * a22 - a12 * a12
-                ok = (det > 1e-8 * (a11 + a22) ** 2) & (cnt >= 2)
-                safe = torch.where(ok, det, torch.ones_like(det))
-                x_new = torch.stack([(a22 * b1 - a12 * b2) / safe, (a11 * b2 - a12 * b1) / safe], -1)
-                move = ok & torch.isfinite(x_new).all(-1) & live
-                x_new = torch.where(move[:, None], x_new, x)
-                n_inl[g, ks] = torch.where(live, cnt.to(torch.long), n_inl[g, ks])
-                if it:  # a keypoint stops once its step is below refine_tol
-                    live = live & ((x_new - x).abs().amax(-1) >= refine_tol)
-                x = x_new
-                if not bool(live.any()):
-                    break
-            out[g, ks] = x
-    return out, n_inl
-
+    """The baseline of this benchmark, the refit as it ran before it was batched: one image at a time, each
+    stopping on its own (a host synchronisation, ``bool(live.any())``, per image and Gauss-Newton step):
+    the library's refit called per image with its early exit on."""
+    parts = [REFIT(hyp[g:g + 1], pts[g:g + 1], vec[g:g + 1], usable[g:g + 1], tan_t, refine_iters,
+                   refine_tol, chunk_elems, early_exit=True) for g in range(len(hyp))]
+    return torch.cat([k for k, _ in parts]), torch.cat([n for _, n in parts])
 
 
 class HostReads:
