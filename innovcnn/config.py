@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Literal
 
 from datagen.config import ConfigError, PipelineConfig, from_dict
 
 from .augment import AugmentConfig
-from .sources import parse_train_sources
+from .sources import parse_train_sources, setting_path
 
 __all__ = ["PVNetTrainConfig", "InnovTrainConfig", "EvaluateConfig", "ZoomConfig", "load_sections",
            "learning_rate", "LR_SCHEDULES"]
@@ -128,9 +127,6 @@ class EvaluateConfig:
 def _check_evaluate_data(ev: EvaluateConfig, base_dir: str, where: str) -> None:
     """Check ``evaluate.data``, ``min_visib_fract`` and ``image_lists``; resolve their paths against the
     pipeline file's folder (``data`` becomes {root: absolute path, split})."""
-    def resolve(p: str) -> str:
-        q = Path(p).expanduser()
-        return str((q if q.is_absolute() else Path(base_dir) / q).resolve())
     if ev.data is not None:
         if not isinstance(ev.data, dict) or not isinstance(ev.data.get("root"), str) or \
                 set(ev.data) - {"root", "split"}:
@@ -139,7 +135,7 @@ def _check_evaluate_data(ev: EvaluateConfig, base_dir: str, where: str) -> None:
         split = ev.data.get("split", ev.split)
         if not isinstance(split, str) or not split or "/" in split:
             raise ConfigError(f"{where}: 'evaluate.data.split' must be a split folder name, got {split!r}")
-        ev.data = {"root": resolve(ev.data["root"]), "split": split}
+        ev.data = {"root": setting_path(base_dir, ev.data["root"]), "split": split}
         ev.split = split
     if ev.min_visib_fract is not None and (isinstance(ev.min_visib_fract, bool) or
                                            not 0.0 <= float(ev.min_visib_fract) <= 1.0):
@@ -150,7 +146,7 @@ def _check_evaluate_data(ev: EvaluateConfig, base_dir: str, where: str) -> None:
     for k, v in ev.image_lists.items():
         if isinstance(k, bool) or not str(k).isdigit() or not isinstance(v, str):
             raise ConfigError(f"{where}: 'evaluate.image_lists.{k}' must map an object id to a file, got {v!r}")
-        lists[int(k)] = resolve(v)
+        lists[int(k)] = setting_path(base_dir, v)
     ev.image_lists = lists
 
 

@@ -52,6 +52,12 @@ class TrainSource:
         return Path(self.root) if self.root is not None else Path(default_root)
 
 
+def setting_path(base_dir: str | Path, p: str) -> str:
+    """A path from a pipeline file (``~`` expanded, relative to the file's folder ``base_dir``), resolved."""
+    q = Path(p).expanduser()
+    return str((q if q.is_absolute() else Path(base_dir) / q).resolve())
+
+
 def parse_train_sources(raw, base_dir: str | Path, where: str, key: str) -> list[dict]:
     """Check a ``train_sources`` list from a pipeline file and resolve its roots against ``base_dir``.
 
@@ -81,14 +87,12 @@ def parse_train_sources(raw, base_dir: str | Path, where: str, key: str) -> list
         if root is not None:
             if not isinstance(root, str) or not root:
                 raise ConfigError(f"{where}: '{k}.root' must be a folder path, got {root!r}")
-            p = Path(root).expanduser()
-            root = str((p if p.is_absolute() else Path(base_dir) / p).resolve())
+            root = setting_path(base_dir, root)
         lists = item.get("image_lists") or {}
         if not isinstance(lists, dict) or any(isinstance(o, bool) or not str(o).isdigit() or not isinstance(f, str)
                                               for o, f in lists.items()):
             raise ConfigError(f"{where}: '{k}.image_lists' must map object ids to files, got {lists!r}")
-        lists = {int(o): str(Path(f) if Path(f).is_absolute() else (Path(base_dir) / f).resolve())
-                 for o, f in lists.items()}
+        lists = {int(o): setting_path(base_dir, f) for o, f in lists.items()}
         out.append({"root": root, "split": split, "weight": float(weight),
                     **({"image_lists": lists} if lists else {})})
     return out
