@@ -59,6 +59,8 @@ class PVNetTrainConfig:
     train_sources: list = field(default_factory=list)
     objects: list = field(default_factory=list)   # object ids to train; empty: every object of the pipeline
     num_workers: int = 2               # loader processes per rank; -1: the cores per rank less one (at least 1)
+    num_threads: int = 0               # intra-op threads of the run; 0: the cores per rank less num_workers (>= 1)
+    compile: bool = False              # torch.compile the net for the training steps (eager: false)
     val_every: int = 5                 # epochs; 0: never. Validation reads the `val` split (never `test`)
     val_every_steps: int = 0           # also validate every this many steps (0: off)
     val_images: int = 64
@@ -108,7 +110,7 @@ class EvaluateConfig:
     tol: float = 1e-3                  # stop when the mean |F| over the mask falls below this
     record_every: int = 1              # per-iteration SD and ADD(-S) every this many iterations
     max_images: int = 0                # 0: all
-    overlays: int = 8                  # overlay PNGs per object
+    overlays: int = 8                  # overlay PNGs per object, of images drawn at random (seed)
     batch_size: int = 16
     device: Literal["auto", "cpu", "cuda"] = "auto"
     ransac_hyp: int = 128
@@ -170,6 +172,8 @@ def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
                 len(c.zoom.fill_jitter) != 2 or not 0 < c.zoom.fill_jitter[0] <= c.zoom.fill_jitter[1]:
             raise ConfigError(f"{where}: '{name}.zoom' needs prob in [0, 1], fill in (0, 1], shift >= 0 and "
                               f"fill_jitter [min, max] with 0 < min <= max")
+        if c.num_threads < 0:
+            raise ConfigError(f"{where}: '{name}.num_threads' must be >= 0 (0: the cores less the loader's workers)")
         if c.num_workers < -1:
             raise ConfigError(f"{where}: '{name}.num_workers' must be >= 0, or -1 for the cores per rank less one")
         if not c.loss_beta >= 0:

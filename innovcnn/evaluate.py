@@ -196,6 +196,7 @@ class LoadedModels:
     precision: object
     innov: torch.nn.Module | None = None
     kpts_3d: np.ndarray | None = None     # (K, 3) mm, the keypoints the PVNet was trained on (newer checkpoints)
+    budgets: dict | None = None           # {"pvnet": budget, "innov": budget}: the checkpoints' training budgets
 
 
 def load_models(pvnet_ckpt, ev: EvaluateConfig, innov_ckpt=None, device: str | None = None) -> LoadedModels:
@@ -217,7 +218,9 @@ def load_models(pvnet_ckpt, ev: EvaluateConfig, innov_ckpt=None, device: str | N
     kp = pobj["meta"].get("kpts_3d")
     return LoadedModels(pvnet=pvnet, out_hw=(int(tcfg["height"]), int(tcfg["width"])), zoom_fill=fill,
                         num_keypoints=K, device=dev, precision=prec, innov=innov,
-                        kpts_3d=None if kp is None else np.asarray(kp, np.float64))
+                        kpts_3d=None if kp is None else np.asarray(kp, np.float64),
+                        budgets={"pvnet": pobj["meta"].get("budget"),
+                                 **({"innov": iobj["meta"].get("budget")} if innov is not None else {})})
 
 
 def pvnet_outputs(models: LoadedModels, img: torch.Tensor) -> dict:
@@ -372,6 +375,9 @@ def evaluate_models(models: LoadedModels, ds: PoseDataset, order: list, obj: Obj
     curve = {"t": sorted(record_ts), "sd": {t: [] for t in record_ts}, "add_ok": {t: [] for t in record_ts},
              "add": {t: [] for t in record_ts}}
 
+    # the images shown: drawn at random (from ev.seed), not chosen by how well they score
+    shown = set(np.random.default_rng([ev.seed, obj.obj_id, 11]).choice(n, size=min(ev.overlays, n),
+                                                                         replace=False).tolist())
     bar = tqdm(total=n, desc=f"evaluate obj {obj.obj_id}", unit="img", disable=not progress)
     for s0 in range(0, n, ev.batch_size):
         t_batch = time.perf_counter()
@@ -403,10 +409,10 @@ def evaluate_models(models: LoadedModels, ds: PoseDataset, order: list, obj: Obj
             for b, r in enumerate(_rows(batch, posesT, sdT, scoresT, t_in)):
                 r.update(iterations=int(rr.iterations[b]), converged=bool(rr.converged[b]))
                 res_in.append(r)
-        if overlay_dir is not None and len(overlays) < ev.overlays:
+        if overlay_dir is not None:
             for b in range(nb):
-                if len(overlays) >= ev.overlays:
-                    break
+                if s0 + b not in shown:
+                    continue
                 src = batch.srcs[b] if batch.srcs is not None else read_image(batch.infos[b]["rgb"])
                 if recorder is not None:
                     steps = [(t, recorder.at.get(t, (None, None, posesT))[2][b]) for t in overlay_ts]
@@ -429,4 +435,5 @@ def evaluate_models(models: LoadedModels, ds: PoseDataset, order: list, obj: Obj
                          "add_acc": [100.0 * float(np.mean(curve["add_ok"][t])) for t in ts]}
     return {"obj_id": obj.obj_id, "images": n, "symmetric": obj.symmetric, "diameter": obj.diameter,
             "zoom": models.zoom_fill is not None,
-            "pvnet": res_pv, "innov": res_in if innov is not None else None, "curve": summary_curve}
+            "pvnet": res_pv, "innov": res_in if innov is not None else None, "curve": summary_curve,
+            "budget": dict(models.budgets or {})}

@@ -148,6 +148,10 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
             ip = None
         results.append(evaluate_object(data, oid, pp, ev, innov_ckpt=ip, device=device,
                                        overlay_dir=report_dir / "overlays", progress=progress))
+    from .budget import read_unit, with_units
+    unit = read_unit(runs)
+    for r in results:                          # the training budget beside every figure, in units where known
+        r["budget"] = {k: with_units(b, unit) for k, b in (r.get("budget") or {}).items()}
     names = {o.id: o.name or str(o.id) for o in cfg.objects}
     scored = {"root": str(data), "split": ev.split, "generated": ev.data is None,
               "test_targets": ev.test_targets, "min_visib_fract": min_visib(ev),
@@ -155,7 +159,7 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
               "instances": {str(r["obj_id"]): r["images"] for r in results}}
     settings = {"evaluate": to_dict(ev), "pvnet_train": to_dict(pv), "innov_train": to_dict(inn),
                 "data": str(data), "train_data": str(train_data), "scored": scored,
-                "seconds": round(time.perf_counter() - t0, 1), **(extra_settings or {})}
+                "seconds": round(time.perf_counter() - t0, 1), "budget_unit": unit, **(extra_settings or {})}
     rep = write_report(results, report_dir, settings, names)
     if bop_results is not None:
         from .bop_results import result_name, rows_from_evaluation, write_bop19_csv
@@ -233,6 +237,19 @@ def _ddp_wait_group(device: str):
     return rank, dist.new_group(backend="gloo", timeout=timedelta(hours=48))
 
 
+def _measure_unit(runs: Path, device: str) -> float | None:
+    """On a CPU: this machine's budget unit (:func:`innovcnn.budget.measure_unit_ms`, about 10 s), recorded in
+    ``RUNS/budget_unit.json`` so that the report gives training budgets in units; None on a GPU."""
+    from .budget import measure_unit_ms, write_unit
+    from .checkpoints import resolve_device
+    if resolve_device(device).type != "cpu":
+        return None
+    ms = measure_unit_ms()
+    write_unit(runs, ms)
+    log.info("budget unit on this machine: %.0f ms (eager fp32 channels_last PVNet step, 96x128, batch 16)", ms)
+    return ms
+
+
 def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, progress: bool = True) -> dict:
     """generate -> train PVNet -> train Innovation -> evaluate, each resuming."""
     from datagen.generate import generate
@@ -242,6 +259,7 @@ def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, pro
     t0 = time.perf_counter()
     timings = {}
     rank, wait = _ddp_wait_group(device or pv.device)
+    unit = _measure_unit(runs, device or pv.device) if rank == 0 else None
     if rank == 0:                                   # under torchrun only rank 0 generates; the others wait
         gen_summary = generate(cfg, out=data, resume=True, progress=progress)
         timings["generate_s"] = gen_summary["seconds"]
@@ -261,5 +279,10 @@ def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, pro
                          extra_settings={"timings": timings})
     timings["evaluate_s"] = round(time.perf_counter() - t, 1)
     timings["total_s"] = round(time.perf_counter() - t0, 1)
-    log.info("pipeline done in %.1f s: %s", timings["total_s"], rep["report"])
+    if unit:
+        timings["total_units"] = round(1000.0 * timings["total_s"] / unit)
+        log.info("pipeline done in %.1f s (%d budget units of %.0f ms): %s", timings["total_s"],
+                 timings["total_units"], unit, rep["report"])
+    else:
+        log.info("pipeline done in %.1f s: %s", timings["total_s"], rep["report"])
     return {"report": rep["report"], "timings": timings, "summaries": rep["summaries"]}

@@ -15,6 +15,8 @@ import numpy as np
 from datagen.geometry import project_points
 from datagen.inspection import box_corners, draw_box
 
+from .budget import format_budget
+
 log = logging.getLogger(__name__)
 
 __all__ = ["summarize", "add_auc", "error_statistics", "write_report", "write_overlays", "markdown_tables", "ablation_markdown", "plot_curves"]
@@ -71,6 +73,7 @@ def summarize(result: dict) -> dict:
         out["improvement"] = {k: out["innov"][k] - out["pvnet"][k] for k in ("add_s", "proj", "auc")}
     if result.get("curve"):
         out["curve"] = result["curve"]
+    out["budget"] = result.get("budget") or {}
     return out
 
 
@@ -101,6 +104,7 @@ def markdown_tables(summaries: list, names: dict | None = None) -> str:
             avg_i = float(np.mean([s["innov"][metric] for s in summaries]))
             row += f" {_fmt(avg_i)} | {_fmt(avg_i - avg_p)} |"
         lines += [row, ""]
+        lines += budget_lines(summaries, names, has_innov)
     lines += ["### Errors (AUC of ADD(-S) over 0 .. 0.5 d; medians count failed poses as infinite)", "",
               "| Object | model | ADD(-S) AUC | median ADD(-S) mm | median ADD(-S) / d | median keypoint error px "
               "(network) | (source) |", "|---|---|---|---|---|---|---|"]
@@ -113,6 +117,7 @@ def markdown_tables(summaries: list, names: dict | None = None) -> str:
                              f"{_fmt(e['median_add_d'])} | {_fmt(e['median_kpt_err'])} | "
                              f"{_fmt(e['median_kpt_err_src'])} |")
     lines.append("")
+    lines += budget_lines(summaries, names, has_innov)
     if has_innov:
         lines += ["### State Distance (mean over PVNet's predicted mask; lower is better)", "",
                   "| Object | PVNet X(0) | after refinement | change |", "|---|---|---|---|"]
@@ -124,6 +129,18 @@ def markdown_tables(summaries: list, names: dict | None = None) -> str:
         lines.append("")
     lines.append("\\* symmetric object, scored with ADD-S.")
     return "\n".join(lines) + "\n"
+
+
+def budget_lines(summaries: list, names: dict | None, has_innov: bool) -> list[str]:
+    """The training budget of the figures above, one line per object and model (steps, minutes, units, threads,
+    precision, CPU), so that no accuracy is read without it."""
+    out = []
+    for s in summaries:
+        label = (names or {}).get(s["obj_id"], str(s["obj_id"]))
+        b = s.get("budget") or {}
+        out.append(f"Trained: {label}: PVNet {format_budget(b.get('pvnet'))}" +
+                   (f"; Innovation CNN {format_budget(b.get('innov'))}" if has_innov else "") + ".")
+    return out + [""]
 
 
 def ablation_markdown(variants: dict) -> str:

@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from datagen.config import to_dict
 
+from .budget import budget_record, resolve_threads
 from .checkpoints import (
     RUN_NEUTRAL_KEYS,
     build_model,
@@ -289,6 +290,39 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     ckpt_path = rdir / "checkpoint.pt"
     if ckpt_path.exists() and not resume:
         raise TrainError(f"{ckpt_path}: a run exists; pass --resume to continue it or choose another --out")
+    workers = loader_workers(tc.num_workers)
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(resolve_threads(tc.num_threads, workers))
+    try:
+        return _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor, rdir, ckpt_path,
+                      workers, pipeline_dict, resume, pvnet_ckpt, progress, fps)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+class _Clock:
+    """Seconds spent in what the training loop waits on: its batches (``data_s``) and validation (``val_s``)."""
+
+    def __init__(self):
+        self.data_s = 0.0
+        self.val_s = 0.0
+
+    def batches(self, it, dev: torch.device):
+        """The batches of ``it`` on ``dev`` (:func:`_stack`), the time spent waiting for each added to data_s."""
+        it = iter(it)
+        while True:
+            t = time.perf_counter()
+            try:
+                b = _stack(next(it), dev)
+            except StopIteration:
+                return
+            self.data_s += time.perf_counter() - t
+            yield b
+
+
+def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor, rdir, ckpt_path, workers,
+           pipeline_dict, resume, pvnet_ckpt, progress, fps) -> dict:
+    """The body of :func:`train`, with this run's intra-op threads set."""
     torch.manual_seed(tc.seed)
     ds, sources_note = _training_data(data_root, obj_id, tc, rdir, fps, write=rank == 0)
     K = ds.num_keypoints
@@ -310,11 +344,16 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     model = net
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
+    # the training steps run the compiled module (tc.compile) or the eager one; both share the parameters, and
+    # validation and the checkpoints use the eager module
+    step_model = torch.compile(model) if tc.compile else model
     scaler = torch.amp.GradScaler("cuda") if prec.needs_scaler else None
     if obj is not None and scaler is not None and obj.get("scaler"):
         scaler.load_state_dict(obj["scaler"])
-    log.info("%s object %d: %d samples, precision %s%s on %s", kind, obj_id, len(ds), prec.name,
-             ", channels_last" if prec.channels_last else "", dev)
+    threads = torch.get_num_threads()
+    log.info("%s object %d: %d samples, precision %s%s%s on %s, %d threads, %d loader workers", kind, obj_id,
+             len(ds), prec.name, ", channels_last" if prec.channels_last else "", ", compiled" if tc.compile else "",
+             dev, threads, workers)
     if rank == 0:
         rdir.mkdir(parents=True, exist_ok=True)
         (rdir / "config.yaml").write_text(yaml.safe_dump({"kind": kind, "obj_id": obj_id, "train": to_dict(tc),
@@ -324,11 +363,21 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                                                          sort_keys=True))
     metrics = open(rdir / "metrics.jsonl", "a") if rank == 0 else None
     t_start = time.perf_counter()
-    val_s = 0.0                        # time spent validating, left out of the training time
+    clock = _Clock()                   # validation time is left out of the training time
+    steps0 = step
+    prior_s = float((obj or {}).get("meta", {}).get("budget", {}).get("train_s", 0.0))   # before a resume
+
+    saved: dict = {}                   # the budget of the last checkpoint, which the summary repeats
+
+    def budget(steps_now: int) -> dict:
+        saved["budget"] = budget_record(steps_now, prior_s + time.perf_counter() - t_start - clock.val_s, threads,
+                                        prec.name, tc.compile, str(dev), rank_batch * world, tc.height, tc.width,
+                                        tc.net_width, clock.data_s)
+        return saved["budget"]
     first_loss = last_loss = last_loss_t = None
     stopped = False
     total_steps = tc.max_steps or None
-    loader = _Loader(ds, loader_workers(tc.num_workers), pin=dev.type == "cuda")
+    loader = _Loader(ds, workers, pin=dev.type == "cuda")
     if dev.type == "cuda":
         torch.backends.cudnn.benchmark = True      # fixed input sizes: let cuDNN pick its fastest kernels
     bar = tqdm(total=total_steps, initial=step, unit="step", desc=f"{kind} obj {obj_id}",
@@ -342,14 +391,13 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
             start_b = batch0 if epoch == epoch0 else 0
             model.train()
             run_loss, run_n = 0.0, 0
-            for bi, samples in enumerate(loader.epoch(epoch, batches[start_b:]), start=start_b):
-                b = _stack(samples, dev)
+            for bi, b in enumerate(clock.batches(loader.epoch(epoch, batches[start_b:]), dev), start=start_b):
                 lr = learning_rate(tc, epoch, step, spe) * lr_factor
                 for g in optimizer.param_groups:
                     g["lr"] = lr
                 if kind == "pvnet":
                     with prec.autocast():
-                        out_ = model(prec.input(b["img"]))
+                        out_ = step_model(prec.input(b["img"]))
                     loss, parts = pvnet_loss({k: v.float() for k, v in out_.items()}, b["mask"], b["vertex"],
                                              tc.loss_beta, tc.loss_norm)
                     optimizer.zero_grad(set_to_none=True)
@@ -366,7 +414,7 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                             gen = torch.Generator().manual_seed(int(np.random.SeedSequence(
                                 [tc.seed, epoch, bi, 5]).generate_state(1)[0]))
                             X0 = gt_noise_state(b["mask"], b["kpts_2d"], tc.noise, gen)
-                    recs, n_steps = innov_step(model, optimizer, b["img"], X0, b["vertex"], b["mask"], tc, scaler,
+                    recs, n_steps = innov_step(step_model, optimizer, b["img"], X0, b["vertex"], b["mask"], tc, scaler,
                                                prec, as_tensors=True)
                     rec_t = {k: torch.stack([r[k] for r in recs]).mean() for k in recs[0]}
                     rec_t["loss_per_update"] = torch.stack([r["loss"] for r in recs])
@@ -383,15 +431,18 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                     rec = {k: (v.tolist() if v.ndim else float(v)) for k, v in rec_t.items()}
                     metrics.write(json.dumps({"epoch": epoch, "step": step, "lr": lr, **rec,
                                               "time_s": round(time.perf_counter() - t_start, 2),
-                                              "train_s": round(time.perf_counter() - t_start - val_s, 2)}) + "\n")
+                                              "train_s": round(prior_s + time.perf_counter() - t_start
+                                                               - clock.val_s, 2),
+                                              "data_s": round(clock.data_s, 2),
+                                              "threads": torch.get_num_threads()}) + "\n")
                     metrics.flush()
                 last = bool(total_steps and step >= total_steps)
                 if tc.val_every_steps and (last or (step - n_steps) // tc.val_every_steps != step // tc.val_every_steps):
                     if metrics is not None:        # rank 0, on the unwrapped model; the others wait
                         t_val = time.perf_counter()
-                        train_s = t_val - t_start - val_s
+                        train_s = prior_s + t_val - t_start - clock.val_s
                         v = validate(kind, model, pvnet, data_root, obj_id, tc, dev, prec)
-                        val_s += time.perf_counter() - t_val
+                        clock.val_s += time.perf_counter() - t_val
                         metrics.write(json.dumps({"epoch": epoch, "step": step, "lr": lr, "val": v,
                                                   "train_s": round(train_s, 2)}) + "\n")
                         metrics.flush()
@@ -400,7 +451,8 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                     stopped = True
                     if rank == 0:
                         save_checkpoint(ckpt_path, model, optimizer, {**meta_base, "epoch": epoch, "step": step,
-                                                                      "batch_in_epoch": bi + 1}, scaler)
+                                                                      "batch_in_epoch": bi + 1,
+                                                                      "budget": budget(step)}, scaler)
                     break
             if stopped:
                 break
@@ -410,25 +462,28 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
                 if validating:             # rank 0, on the unwrapped model; the others wait at the barrier
                     t_val = time.perf_counter()
                     rec["val"] = validate(kind, model, pvnet, data_root, obj_id, tc, dev, prec)
-                    val_s += time.perf_counter() - t_val
+                    clock.val_s += time.perf_counter() - t_val
                 metrics.write(json.dumps(rec) + "\n")
                 metrics.flush()
             if validating:
                 _barrier(world)
             if rank == 0:
                 save_checkpoint(ckpt_path, model, optimizer, {**meta_base, "epoch": epoch + 1, "step": step,
-                                                              "batch_in_epoch": 0}, scaler)
+                                                              "batch_in_epoch": 0, "budget": budget(step)}, scaler)
     finally:
         bar.close()
         if metrics is not None:
             metrics.close()
     if last_loss_t is not None:
         last_loss = float(last_loss_t)
-    secs = time.perf_counter() - t_start - val_s
+    secs = time.perf_counter() - t_start - clock.val_s
     _barrier(world)                    # every rank has finished and rank 0 has saved
     summary = {"kind": kind, "obj_id": obj_id, "rank": rank, "steps": step, "seconds": round(secs, 1), "device": str(dev),
-               "precision": prec.name, "validation_seconds": round(val_s, 1),
-               "first_loss": first_loss, "last_loss": last_loss, "checkpoint": str(ckpt_path), "samples": len(ds)}
+               "precision": prec.name, "validation_seconds": round(clock.val_s, 1),
+               "first_loss": first_loss, "last_loss": last_loss, "checkpoint": str(ckpt_path), "samples": len(ds),
+               "threads": threads, "loader_workers": workers, "data_wait_s": round(clock.data_s, 1),
+               "steps_this_run": step - steps0,
+               "budget": saved["budget"] if saved.get("budget", {}).get("steps") == step else budget(step)}
     log.info("%s object %d: %d steps in %.1f s on %s, loss %.4g -> %.4g", kind, obj_id, step, secs, dev,
              first_loss or float("nan"), last_loss or float("nan"))
     return summary

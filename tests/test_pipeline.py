@@ -9,6 +9,7 @@ import yaml
 from bop_fixture import write_tiny_bop
 
 from datagen.config import load_pipeline
+from innovcnn.budget import write_unit
 from innovcnn.pipeline import ablation_stage, evaluate_stage, runs_root, train_stage
 from innovcnn.train import load_checkpoint
 
@@ -43,9 +44,19 @@ def test_stages_report_and_resume(pipeline):
     lines = [json.loads(l) for l in (runs / "pvnet" / "obj_000001" / "metrics.jsonl").read_text().splitlines()]
     steps = [l for l in lines if "loss" in l]                      # log_every 1: one line per optimiser step
     assert [l["step"] for l in steps] == [1, 2] and all(math.isfinite(l["loss"]) for l in steps), lines
+    write_unit(runs, 250.0)                                        # as `innovcnn run` records it
     rep = evaluate_stage(cfg, data, runs, progress=False)
     md = (runs / "report" / "report.md").read_text()
     assert "| box |" in md and "ADD(-S)" in md and "Settings" in md
+    # the training budget beside the figures: each run's own record, in units of the recorded unit
+    js = json.loads((runs / "report" / "results.json").read_text())
+    for kind in ("pvnet", "innov"):
+        done = json.loads((runs / kind / "obj_000001" / "done.json").read_text())["budget"]
+        got = js["objects"][0]["budget"][kind]
+        assert got["steps"] == done["steps"] == 2 and got["train_s"] == done["train_s"]
+        assert got["units"] == round(1000 * done["train_s"] / 250.0) and got["unit_ms"] == 250.0
+    assert js["settings"]["budget_unit"]["unit_ms"] == 250.0
+    assert "Trained: box: PVNet 2 steps of 4 at 64x80" in md and "; Innovation CNN 2 steps of 4" in md
     assert list((runs / "report" / "overlays").glob("obj_000001_*.png"))
     assert rep["summaries"][0]["images"] == 4
     table = ablation_stage(cfg, data, runs, progress=False)
