@@ -1,6 +1,7 @@
 """PVNet alone against PVNet + Innovation CNN on the `test` split of a generated set of the demo objects.
 
-    python bench/accuracy.py [--pipeline pipelines/accuracy.yaml] [--device cpu|cuda]
+    python bench/accuracy.py [--pipeline pipelines/accuracy.yaml] [--device cpu|cuda] [--study RUNS ...]
+    python bench/accuracy.py --study-only RUNS_A RUNS_B ...      # the study table of recipes trained side by side
 
 Runs the pipeline's stages (generate, train PVNet, train the Innovation CNN, evaluate; each resumes) and prints,
 for PVNet and PVNet + Innovation on `test`: ADD(-S) at 0.1 d, the AUC of ADD(-S) over 0 .. 0.5 d, 2D projection
@@ -8,6 +9,12 @@ at 5 px, the median ADD(-S) (mm and d), the median voted-keypoint error (px at t
 the source's), the State Distance before and after refinement and ADD(-S) against rho; then the `val` curve
 (ADD(-S), AUC, field cosine, mask IoU) against training minutes from each run's metrics.jsonl, and the
 settings with the training budget. Nothing is chosen on `test`: the settings are the pipeline file's.
+Training time is given in minutes and in budget units (:mod:`innovcnn.budget`, measured at the start on a
+CPU); the val curve is also drawn, against units, in ``RUNS/report/val_curve.png``.
+
+``--study``: runs folders of other recipes (each trained with ``innovcnn train`` on the same data, for the same
+budget): their val records side by side and ranked by val AUC at the last step they all reached (the
+learning-efficiency study; ``--study-only`` prints just that).
 """
 from __future__ import annotations
 
@@ -26,7 +33,8 @@ sys.path.insert(0, str(ROOT))
 from datagen.cli import setup_logging  # noqa: E402
 from datagen.config import load_pipeline, to_dict  # noqa: E402
 from datagen.generate import generate  # noqa: E402
-from innovcnn.checkpoints import run_dir  # noqa: E402
+from innovcnn.budget import cpu_model, format_budget, measure_unit_ms, read_unit, write_unit  # noqa: E402
+from innovcnn.checkpoints import RUN_NEUTRAL_KEYS, resolve_device, run_dir  # noqa: E402
 from innovcnn.config import load_sections  # noqa: E402
 from innovcnn.evaluate import evaluate_object  # noqa: E402
 from innovcnn.pipeline import evaluate_stage, object_ids, runs_root, train_stage  # noqa: E402
@@ -49,6 +57,72 @@ def val_curve(metrics: Path) -> list[dict]:
     return out
 
 
+def _recipe(runs: Path) -> dict:
+    """The PVNet settings a runs folder was trained with (its config.yaml), {} when it has none."""
+    import yaml
+    p = Path(runs) / "pvnet" / "obj_000001" / "config.yaml"
+    try:
+        return (yaml.safe_load(p.read_text()) or {}).get("train", {})
+    except OSError:
+        return {}
+
+
+def study_table(run_folders: list, unit_ms: float | None) -> list[str]:
+    """The learning-efficiency study: every recipe's val records (PVNet, object 1) as rows, with the settings
+    that differ, then the ranking by val AUC at equal budget (the training time every recipe reached)."""
+    curves = {str(r): val_curve(Path(r) / "pvnet" / "obj_000001" / "metrics.jsonl") for r in run_folders}
+    curves = {k: v for k, v in curves.items() if v}
+    if not curves:
+        return ["(no val records in the study's runs)"]
+    recipes = {k: _recipe(Path(k)) for k in curves}
+    keys = sorted({key for r in recipes.values() for key in r if key not in RUN_NEUTRAL_KEYS})
+    differ = [key for key in keys if len({json.dumps(r.get(key), sort_keys=True) for r in recipes.values()}) > 1]
+    cols = ["recipe", *differ, "step", "minutes", "units", "val AUC", "val ADD(-S) %", "median ADD(-S) / d",
+            "median kpt px"]
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for k, curve in curves.items():
+        cells = "".join(f"{json.dumps(recipes[k].get(d))} | " for d in differ)
+        for r in curve:
+            units = f"{60000.0 * r['minutes'] / unit_ms:,.0f}" if unit_ms else "-"
+            out.append(f"| {Path(k).name} | {cells}{r['step']} | {r['minutes']:.1f} | {units} | "
+                       f"{_f(r.get('auc'), 3)} | {_f(r.get('add_s'), 1)} | {_f(r.get('median_add_d'), 3)} | "
+                       f"{_f(r.get('median_kpt_err'), 1)} |")
+    # equal budget: the training time every recipe reached (recipes differ in the cost of a step)
+    common = min(max(r["minutes"] for r in c) for c in curves.values()) + 1e-6
+    at = {k: max((r for r in c if r["minutes"] <= common), key=lambda r: r["minutes"], default=None)
+          for k, c in curves.items()}
+    ranked = sorted((k for k in at if at[k]), key=lambda k: -(at[k].get("auc") or 0.0))
+    out += ["", f"Ranked by val AUC at the last record within {common:.1f} training minutes (the budget every "
+            f"recipe reached): " + ", ".join(f"{Path(k).name} {at[k].get('auc', float('nan')):.3f} (step "
+                                             f"{at[k]['step']})" for k in ranked)]
+    return out
+
+
+def plot_val_curve(curves: dict, path: Path, unit_ms: float | None) -> bool:
+    """val AUC and ADD(-S) against training budget (units where known, else minutes), one line per run."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for name, curve in curves.items():
+        x = [60000.0 * r["minutes"] / unit_ms if unit_ms else r["minutes"] for r in curve]
+        axes[0].plot(x, [r.get("auc") for r in curve], "o-", label=name)
+        axes[1].plot(x, [r.get("add_s") for r in curve], "o-", label=name)
+    for a, ylabel in zip(axes, ("val ADD(-S) AUC (0-0.5 d)", "val ADD(-S) % (0.1 d)")):
+        a.set_xlabel(f"training budget (units of {unit_ms:.0f} ms)" if unit_ms else "training budget (minutes)")
+        a.set_ylabel(ylabel)
+        a.grid(alpha=0.3)
+        a.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--pipeline", default=str(ROOT / "pipelines" / "accuracy.yaml"))
@@ -56,11 +130,23 @@ def main():
     ap.add_argument("--alphas", type=float, nargs="+", default=[0.05, 0.1, 0.2],
                     help="test-time refinement steps tried on val; the best val AUC is used on test")
     ap.add_argument("--val-images", type=int, default=100)
+    ap.add_argument("--study", nargs="*", default=[], help="runs folders of other recipes, for the study table")
+    ap.add_argument("--study-only", nargs="+", default=None, help="print the study table of these runs folders")
     args = ap.parse_args()
     setup_logging(-1)
+    if args.study_only:
+        unit = read_unit(args.study_only[0])
+        print("\n".join(study_table(args.study_only, unit["unit_ms"] if unit else None)))
+        return
     cfg = load_pipeline(args.pipeline)
     pv, inn, ev = load_sections(cfg, args.pipeline)
     runs = runs_root(cfg)
+    unit = read_unit(runs)
+    if unit is None and resolve_device(args.device or pv.device).type == "cpu":
+        write_unit(runs, measure_unit_ms())
+        unit = read_unit(runs)
+    unit_ms = unit["unit_ms"] if unit else None
+    print(f"budget unit: {unit_ms} ms on {cpu_model()}" if unit_ms else "budget unit: not measured (GPU)")
     timings = {}
     t = time.perf_counter()
     generate(cfg, out=cfg.output, resume=True, progress=False)
@@ -96,8 +182,7 @@ def main():
           f"val {cfg.val.count}, test {cfg.test.count} images")
     for kind, tc in (("pvnet", pv), ("innov", inn)):
         done = [json.loads(p.read_text()) for p in sorted((runs / kind).glob("obj_*/done.json"))]
-        steps = ", ".join(f"obj {d['obj_id']}: {d['steps']} steps, {d['seconds'] / 60:.1f} min on {d['device']}"
-                          for d in done)
+        steps = ", ".join(f"obj {d['obj_id']}: {format_budget(d.get('budget'))}" for d in done)
         print(f"{kind}: {tc.height}x{tc.width}, batch {tc.batch_size}, net_width {tc.net_width}, "
               f"precision {tc.precision}, lr {tc.lr} {tc.lr_schedule} to {tc.lr_min}, zoom prob {tc.zoom.prob} "
               f"fill {tc.zoom.fill}; {steps}")
@@ -122,22 +207,33 @@ def main():
             print("| t | rho | SD | ADD(-S) % |\n|---|---|---|---|")
             for t, rho, sd, acc in zip(c["t"], c["rho"], c["sd"], c["add_acc"]):
                 print(f"| {t} | {rho:.2f} | {sd:.4f} | {acc:.2f} |")
+    def units(minutes):
+        return f"{60000.0 * minutes / unit_ms:,.0f}" if unit_ms else "-"
+
+    pv_curves = {}
     for kind in ("pvnet", "innov"):
         for mfile in sorted((runs / kind).glob("obj_*/metrics.jsonl")):
             curve = val_curve(mfile)
             if not curve:
                 continue
-            print(f"\n## val against training minutes: {kind} {mfile.parent.name}\n")
+            print(f"\n## val against training budget: {kind} {mfile.parent.name}\n")
             if kind == "pvnet":
-                print("| step | minutes | val ADD(-S) % | AUC | median kpt err px | field cosine | mask IoU |\n"
-                      "|---|---|---|---|---|---|---|")
+                pv_curves[f"PVNet {mfile.parent.name}"] = curve
+                print("| step | minutes | units | val ADD(-S) % | AUC | median ADD(-S) / d | median kpt err px | "
+                      "field cosine | mask IoU |\n|---|---|---|---|---|---|---|---|---|")
                 for r in curve:
-                    print(f"| {r['step']} | {r['minutes']:.1f} | {_f(r.get('add_s'))} | {_f(r.get('auc'), 3)} | "
-                          f"{_f(r.get('median_kpt_err'))} | {_f(r.get('field_cos'), 3)} | {_f(r.get('mask_iou'), 3)} |")
+                    print(f"| {r['step']} | {r['minutes']:.1f} | {units(r['minutes'])} | {_f(r.get('add_s'))} | "
+                          f"{_f(r.get('auc'), 3)} | {_f(r.get('median_add_d'), 3)} | {_f(r.get('median_kpt_err'))} | "
+                          f"{_f(r.get('field_cos'), 3)} | {_f(r.get('mask_iou'), 3)} |")
             else:
-                print("| step | minutes | val loss |\n|---|---|---|")
+                print("| step | minutes | units | val loss |\n|---|---|---|---|")
                 for r in curve:
-                    print(f"| {r['step']} | {r['minutes']:.1f} | {_f(r.get('loss'), 4)} |")
+                    print(f"| {r['step']} | {r['minutes']:.1f} | {units(r['minutes'])} | {_f(r.get('loss'), 4)} |")
+    if pv_curves and plot_val_curve(pv_curves, runs / "report" / "val_curve.png", unit_ms):
+        print(f"\nval curve: {runs / 'report' / 'val_curve.png'}")
+    if args.study:
+        print("\n## learning-efficiency study (val, PVNet object 1)\n")
+        print("\n".join(study_table([str(runs)] + list(args.study), unit_ms)))
     print(f"\ntimings: {res['timings']}")
     print(f"settings: pvnet {json.dumps(to_dict(pv))}")
     print(f"settings: innov {json.dumps(to_dict(inn))}")

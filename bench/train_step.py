@@ -1,29 +1,45 @@
-"""Milliseconds per training step at 120x160 for each precision and memory format, with the speed-up over
-fp32 NCHW measured in the same run.
+"""Milliseconds per PVNet training step on this machine: the budget unit first, then, at the demo's and the
+accuracy bench's sizes, eager fp32 NCHW, eager fp32 channels_last and compiled fp32 channels_last on one fixed
+batch, and the trainer itself (data loading, augmentation, the field target and logging included) with the
+pipeline's settings and with each loader choice, all with the speed-up over eager fp32 in the same run.
 
-    python bench/train_step.py [--device cpu|cuda] [--steps 3] [--batches 16 64] [--width 1.0]
+    python bench/train_step.py [--sizes demo accuracy] [--steps 8] [--trainer-steps 30] [--no-compile]
+    python bench/train_step.py --precisions      # also bf16 (CPUs with bf16 units, GPUs) and fp16 (GPUs)
 
-PVNet: one forward + backward + Adam step. Innovation CNN: one update of the inner loop (forward of the
-estimator and the autoencoder, L_innov + gamma L_state, backward, Adam step); a batch with T = 2 costs two.
-Precisions: fp32 and bf16 (autocast; skipped on a CPU without bf16 units), and fp16 with a grad scaler on
-CUDA; each in NCHW and channels_last. Losses run in fp32, as in training.
+Fixed-batch rows: ``--steps`` timed steps (the median) after two warm-up steps; the compiled row also prints
+its warm-up (the first two steps, where torch.compile builds its kernels). Trainer rows: ``innovcnn.train``
+on a small synthetic 640x480 JPEG dataset (tests/bop_fixture.py) for ``--trainer-steps`` steps with
+``log_every: 1``; ms per step is the training clock between step 6 and the last (validation off), and "waits
+for data" is the part of it the step spent waiting for its batch. Every row uses the threads the trainer's
+``num_threads: 0`` gives (the cores less the loader's workers). The budget unit is the fixed-batch eager fp32
+channels_last step at 96x128, half width, batch 16 (:mod:`innovcnn.budget`).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
 
+from datagen.config import load_pipeline  # noqa: E402
+from innovcnn.budget import available_cores, cpu_model, measure_unit_ms, resolve_threads  # noqa: E402
+from innovcnn.config import load_sections  # noqa: E402
 from innovcnn.losses import innovation_loss, pvnet_loss  # noqa: E402
 from innovcnn.nets.innovation import InnovationCNN  # noqa: E402
 from innovcnn.nets.pvnet import PVNet  # noqa: E402
 from innovcnn.precision import cpu_has_bf16, resolve_precision  # noqa: E402
-from innovcnn.train import backward_step  # noqa: E402
+from innovcnn.train import backward_step, train  # noqa: E402
+
+SIZES = {"demo": ROOT / "pipelines" / "demo.yaml", "accuracy": ROOT / "pipelines" / "accuracy.yaml"}
 
 
 def sync(dev):
@@ -31,71 +47,132 @@ def sync(dev):
         torch.cuda.synchronize()
 
 
-def _step_fn(kind, net, opt, scaler, prec, x, X, mask, field):
-    """One forward + backward + optimiser step of ``net`` on the fixed batch (the losses in fp32)."""
+def fixed_batch_ms(kind, B, H, W, width, prec, compiled, steps, dev, K=9):
+    """(median ms per step, warm-up seconds of the first two steps) of forward + backward + Adam on one fixed
+    batch (losses in fp32, as in training)."""
+    g = torch.Generator().manual_seed(0)
+    img = torch.randn(B, 3, H, W, generator=g).to(dev)
+    mask = (torch.rand(B, H, W, generator=g) > 0.8).long().to(dev)
+    field = torch.nn.functional.normalize(torch.randn(B, 2 * K, H, W, generator=g), dim=1).to(dev)
+    torch.manual_seed(0)
+    net = (PVNet(K, width=width) if kind == "pvnet" else InnovationCNN(K, width=width)).to(dev).train()
+    prec.prepare(net)
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    scaler = torch.amp.GradScaler("cuda") if prec.needs_scaler else None
+    fwd = torch.compile(net) if compiled else net
+    x, X = prec.input(img), prec.input(field * mask.unsqueeze(1))
+
     def step():
         with prec.autocast():
-            out = net(x) if kind == "pvnet" else net(x, X)
+            out = fwd(x) if kind == "pvnet" else fwd(x, X)
         if kind == "pvnet":
             loss = pvnet_loss({k: v.float() for k, v in out.items()}, mask, field)[0]
         else:
             loss = innovation_loss(out["innov"].float(), out["state_rec"].float(), X.float(), field, mask)[0]
         opt.zero_grad(set_to_none=True)
         backward_step(loss, opt, scaler)
-    return step
 
-
-def time_steps(step, steps, dev):
-    step()
-    step()
-    sync(dev)
     t0 = time.perf_counter()
-    for _ in range(steps):
-        step()
+    step()
+    step()
     sync(dev)
-    return 1000 * (time.perf_counter() - t0) / steps
+    warm = time.perf_counter() - t0
+    times = []
+    for _ in range(steps):
+        t = time.perf_counter()
+        step()
+        sync(dev)
+        times.append(time.perf_counter() - t)
+    times.sort()
+    return 1000.0 * times[len(times) // 2], warm
+
+
+def trainer_ms(data: Path, tc, steps: int, dev: str) -> dict:
+    """The trainer's ms per step (and ms a step waited for data) between step 6 and step ``steps``."""
+    tc = dataclasses.replace(tc, max_steps=steps, log_every=1, val_every=0, val_every_steps=0, splits=["train_render"],
+                             train_sources=[], epochs=10_000)
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        s = train("pvnet", data, out, 1, tc, progress=False, device=dev)
+        wall = time.perf_counter() - t0
+        lines = [json.loads(x) for x in (Path(out) / "pvnet" / "obj_000001" / "metrics.jsonl").read_text().splitlines()]
+    rec = {m["step"]: m for m in lines if "loss" in m}
+    a, b = rec[6], rec[steps]
+    n = steps - 6
+    return {"ms": 1000.0 * (b["train_s"] - a["train_s"]) / n, "wait_ms": 1000.0 * (b["data_s"] - a["data_s"]) / n,
+            "threads": s["threads"], "first_steps_s": a["train_s"], "wall_s": wall}
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--steps", type=int, default=3)
-    ap.add_argument("--batches", type=int, nargs="+", default=[16, 64])
-    ap.add_argument("--width", type=float, default=1.0, help="network width multiplier (1.0: the paper's)")
-    ap.add_argument("--models", nargs="+", default=["pvnet", "innov"])
+    ap.add_argument("--sizes", nargs="+", default=["demo", "accuracy"], choices=sorted(SIZES))
+    ap.add_argument("--steps", type=int, default=8, help="timed fixed-batch steps per row (the median)")
+    ap.add_argument("--trainer-steps", type=int, default=30)
+    ap.add_argument("--no-compile", action="store_true", help="leave out the compiled rows")
+    ap.add_argument("--precisions", action="store_true", help="also every precision the device has, both models")
     args = ap.parse_args()
     dev = torch.device(args.device)
-    H, W, K = 120, 160, 9
-    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else \
-        f"CPU, {torch.get_num_threads()} threads, bf16 units: {cpu_has_bf16()}"
-    precisions = ["fp32", "bf16"] + (["fp16"] if dev.type == "cuda" else [])
-    if dev.type == "cpu" and not cpu_has_bf16():
-        precisions.remove("bf16")
-    print(f"device: {name}; {H}x{W}, K = {K}, width {args.width}")
-    print("| model | batch | precision | memory format | ms per step | speed-up over fp32 NCHW |\n|---|---|---|---|---|---|")
-    for B in args.batches:
-        img = torch.randn(B, 3, H, W, device=dev)
-        mask = (torch.rand(B, H, W, device=dev) > 0.8).long()
-        field = torch.nn.functional.normalize(torch.randn(B, 2 * K, H, W, device=dev), dim=1)
-        for kind in args.models:
-            base = None
-            for pname in precisions:
-                for cl in (False, True):
-                    torch.manual_seed(0)
-                    prec = resolve_precision(pname, dev, cl)
-                    net = (PVNet(K, width=args.width) if kind == "pvnet" else
-                           InnovationCNN(K, width=args.width)).to(dev).train()
-                    prec.prepare(net)
-                    opt = torch.optim.Adam(net.parameters(), 1e-3)
-                    scaler = torch.amp.GradScaler("cuda") if prec.needs_scaler else None
-                    x, X = prec.input(img), prec.input(field * mask.unsqueeze(1))
+    from bop_fixture import write_tiny_bop
 
-                    step = _step_fn(kind, net, opt, scaler, prec, x, X, mask, field)
-                    ms = time_steps(step, args.steps, dev)
-                    base = ms if base is None else base
-                    print(f"| {kind} | {B} | {pname} | {'channels_last' if cl else 'NCHW'} | {ms:.0f} | "
-                          f"{base / ms:.2f}x |", flush=True)
-                    del net, opt, step
+    if dev.type == "cpu":
+        unit = measure_unit_ms(steps=args.steps)
+        print(f"budget unit: {unit:.0f} ms (eager fp32 channels_last PVNet, 96x128, half width, batch 16, "
+              f"{available_cores()} threads) on {cpu_model()}, bf16 units: {cpu_has_bf16()}", flush=True)
+    else:
+        print(f"device: {torch.cuda.get_device_name(dev)} (the budget unit is a CPU measure)", flush=True)
+    tmp = tempfile.TemporaryDirectory()
+    data = Path(tmp.name) / "data"
+    write_tiny_bop(data, n_images=64, split="train_render", seed=1, size=(480, 640))
+    print("\n| size | step | threads | ms per step | waits for data ms | speed-up over eager fp32 NCHW | "
+          "over eager fp32 channels_last | compile warm-up s |\n|---|---|---|---|---|---|---|---|", flush=True)
+    for size in args.sizes:
+        cfg = load_pipeline(SIZES[size])
+        pv = load_sections(cfg, str(SIZES[size]))[0]
+        B, H, W, width = pv.batch_size, pv.height, pv.width, pv.net_width
+        label = f"{size} ({H}x{W}, width {width}, batch {B})"
+        threads = resolve_threads(0, 0)
+        torch.set_num_threads(threads)
+        fp32 = resolve_precision("fp32", dev, False)
+        fp32_cl = resolve_precision("fp32", dev, True)
+        base, _ = fixed_batch_ms("pvnet", B, H, W, width, fp32, False, args.steps, dev)
+        cl, _ = fixed_batch_ms("pvnet", B, H, W, width, fp32_cl, False, args.steps, dev)
+
+        def row(name, ms, thr, wait="", warm="", label=label, base=base, cl=cl):
+            print(f"| {label} | {name} | {thr} | {ms:.0f} | {wait} | {base / ms:.2f}x | {cl / ms:.2f}x | {warm} |",
+                  flush=True)
+
+        row("eager fp32 NCHW, fixed batch", base, threads)
+        row("eager fp32 channels_last, fixed batch", cl, threads)
+        if not args.no_compile:
+            ms, warm = fixed_batch_ms("pvnet", B, H, W, width, fp32_cl, True, args.steps, dev)
+            row("compiled fp32 channels_last, fixed batch", ms, threads, warm=f"{warm:.0f}")
+        variants = [("trainer, the pipeline's settings (the default)", {})]
+        for w in (0, 1):
+            if w != pv.num_workers:
+                variants.append((f"trainer, num_workers {w}", {"num_workers": w}))
+        if not args.no_compile:
+            variants.append((f"trainer, compile {not pv.compile}", {"compile": not pv.compile}))
+        for name, over in variants:
+            tc = dataclasses.replace(pv, **over)
+            r = trainer_ms(data, tc, args.trainer_steps, args.device)
+            row(f"{name}: workers {tc.num_workers}, compile {tc.compile}, {tc.precision}", r["ms"], r["threads"],
+                wait=f"{r['wait_ms']:.0f}", warm=f"{r['first_steps_s']:.0f} (6 steps)" if tc.compile else "")
+    if args.precisions:
+        print("\n| model | batch | precision | memory format | ms per step | speed-up over fp32 NCHW |\n"
+              "|---|---|---|---|---|---|")
+        precisions = ["fp32"] + (["bf16"] if dev.type == "cuda" or cpu_has_bf16() else []) + \
+            (["fp16"] if dev.type == "cuda" else [])
+        for kind in ("pvnet", "innov"):
+            ref = None
+            for pname in precisions:
+                for cl_ in (False, True):
+                    ms, _ = fixed_batch_ms(kind, 16, 120, 160, 1.0, resolve_precision(pname, dev, cl_), False,
+                                           args.steps, dev)
+                    ref = ref or ms
+                    print(f"| {kind} | 16 | {pname} | {'channels_last' if cl_ else 'NCHW'} | {ms:.0f} | "
+                          f"{ref / ms:.2f}x |", flush=True)
+    tmp.cleanup()
 
 
 if __name__ == "__main__":
