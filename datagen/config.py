@@ -141,6 +141,7 @@ class PoseConfig:
     sampler: Literal["sphere", "scene_gt"] = "sphere"
     elevation_deg: list = field(default_factory=lambda: [-90.0, 90.0])
     inplane_deg: list = field(default_factory=lambda: [-180.0, 180.0])
+    azimuth_deg: list = field(default_factory=lambda: [-180.0, 180.0])   # sphere: viewpoint azimuth band
     distance_mm: list = field(default_factory=lambda: [500.0, 1100.0])
     center_window: list = field(default_factory=lambda: [0.15, 0.15, 0.85, 0.85])  # x0, y0, x1, y1 in [0, 1]
     min_visible_fraction: float = 0.7  # of the projected silhouette kept inside the image

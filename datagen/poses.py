@@ -196,8 +196,9 @@ class SpherePoseSampler:
 
     Each draw:
 
-    1. viewpoint: sin(elevation) uniform in [sin(e0), sin(e1)] and azimuth uniform in [-pi, pi), i.e. uniform on
-       the spherical band (the whole sphere for the default [-90, 90]); the viewpoint direction in the model frame
+    1. viewpoint: sin(elevation) uniform in [sin(e0), sin(e1)] and azimuth uniform in ``azimuth_deg`` (default
+       [-180, 180): the full turn), i.e. uniform on that part of the spherical band (the whole sphere for the
+       defaults); the viewpoint direction in the model frame
        is (cos e cos a, cos e sin a, sin e) (model z is "up", elevation measured from the model's xy plane);
     2. R0 = look_at_rotation(viewpoint) (model z appears up in the image), then an in-plane rotation uniform in
        ``inplane_deg`` about the optical axis: R1 = inplane_rotation(theta) @ R0;
@@ -217,7 +218,7 @@ class SpherePoseSampler:
 
     def __init__(self, K: np.ndarray, width: int, height: int, model_points: np.ndarray,
                  elevation_deg: Sequence[float] = (-90.0, 90.0), inplane_deg: Sequence[float] = (-180.0, 180.0),
-                 distance_mm: Sequence[float] = (500.0, 1100.0),
+                 azimuth_deg: Sequence[float] = (-180.0, 180.0), distance_mm: Sequence[float] = (500.0, 1100.0),
                  center_window: Sequence[float] = (0.15, 0.15, 0.85, 0.85), min_visible_fraction: float = 0.7,
                  max_tries: int = 100):
         self.K = _check_camera(K, width, height)
@@ -226,6 +227,10 @@ class SpherePoseSampler:
         self.points = _subsample(model_points)
         self.elevation_deg = _range("elevation_deg", elevation_deg, -90.0, 90.0)
         self.inplane_deg = _range("inplane_deg", inplane_deg)
+        self.azimuth_deg = _range("azimuth_deg", azimuth_deg, -360.0, 360.0)
+        # the full turn draws from exactly [-pi, pi), as before the band existed (the same poses, byte for byte)
+        self._azim = (-np.pi, np.pi) if tuple(self.azimuth_deg) == (-180.0, 180.0) else \
+            tuple(float(a) for a in np.deg2rad(self.azimuth_deg))
         self.distance_mm = _range("distance_mm", distance_mm, 0.0)
         if self.distance_mm[0] <= 0.0:
             raise PoseSamplingError(f"distance_mm must be > 0, got {list(self.distance_mm)}")
@@ -249,7 +254,7 @@ class SpherePoseSampler:
                     **kwargs) -> SpherePoseSampler:
         """Build from a :class:`datagen.config.PoseConfig`."""
         return cls(K, width, height, model_points, elevation_deg=cfg.elevation_deg, inplane_deg=cfg.inplane_deg,
-                   distance_mm=cfg.distance_mm, center_window=cfg.center_window,
+                   azimuth_deg=cfg.azimuth_deg, distance_mm=cfg.distance_mm, center_window=cfg.center_window,
                    min_visible_fraction=cfg.min_visible_fraction, **kwargs)
 
     @property
@@ -261,7 +266,7 @@ class SpherePoseSampler:
     def _draw(self, rng: np.random.Generator):
         s0, s1 = np.sin(np.deg2rad(self.elevation_deg))
         elev = float(np.arcsin(np.clip(rng.uniform(s0, s1), -1.0, 1.0)))
-        azim = float(rng.uniform(-np.pi, np.pi))
+        azim = float(rng.uniform(*self._azim))
         inplane = float(np.deg2rad(rng.uniform(*self.inplane_deg)))
         dist = float(rng.uniform(*self.distance_mm))
         u0, v0, u1, v1 = self.window_px

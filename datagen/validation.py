@@ -125,6 +125,9 @@ def _check_poses(p: PoseConfig, where: str) -> None:
     check_range(p.distance_mm, "poses.distance_mm", 0.0, strict_lo=True, where=where)
     check_range(p.elevation_deg, "poses.elevation_deg", -90.0, 90.0, where=where)
     check_range(p.inplane_deg, "poses.inplane_deg", where=where)
+    check_range(p.azimuth_deg, "poses.azimuth_deg", -360.0, 360.0, where=where)
+    if p.azimuth_deg[1] - p.azimuth_deg[0] > 360.0:
+        raise ConfigError(f"{where}: 'poses.azimuth_deg' spans more than a full turn: {p.azimuth_deg}")
     w = p.center_window
     if (not isinstance(w, list) or len(w) != 4 or not all(_number(v) for v in w)
             or not (0 <= w[0] <= w[2] <= 1 and 0 <= w[1] <= w[3] <= 1)):

@@ -31,7 +31,7 @@ CKPT_VERSION = 1
 
 # settings that do not change the trained model: where it runs, how it is logged and validated
 RUN_NEUTRAL_KEYS = frozenset({"num_workers", "device", "log_every", "val_every", "val_every_steps", "val_images",
-                              "val_pose", "objects", "num_threads", "compile"})
+                              "val_pose", "objects", "num_threads", "compile", "prefetch"})
 
 
 def config_differences(old: dict, new: dict) -> list[str]:

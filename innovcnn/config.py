@@ -60,6 +60,7 @@ class PVNetTrainConfig:
     objects: list = field(default_factory=list)   # object ids to train; empty: every object of the pipeline
     num_workers: int = 2               # loader processes per rank; -1: the cores per rank less one (at least 1)
     num_threads: int = 0               # intra-op threads of the run; 0: the cores per rank less num_workers (>= 1)
+    prefetch: int = 1                  # num_workers 0: batches a loader thread prepares ahead (0: in the step)
     compile: bool = False              # torch.compile the net for the training steps (eager: false)
     val_every: int = 5                 # epochs; 0: never. Validation reads the `val` split (never `test`)
     val_every_steps: int = 0           # also validate every this many steps (0: off)
@@ -172,6 +173,8 @@ def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
                 len(c.zoom.fill_jitter) != 2 or not 0 < c.zoom.fill_jitter[0] <= c.zoom.fill_jitter[1]:
             raise ConfigError(f"{where}: '{name}.zoom' needs prob in [0, 1], fill in (0, 1], shift >= 0 and "
                               f"fill_jitter [min, max] with 0 < min <= max")
+        if c.prefetch < 0:
+            raise ConfigError(f"{where}: '{name}.prefetch' must be >= 0 (batches loaded ahead by a thread)")
         if c.num_threads < 0:
             raise ConfigError(f"{where}: '{name}.num_threads' must be >= 0 (0: the cores less the loader's workers)")
         if c.num_workers < -1:

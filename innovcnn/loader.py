@@ -100,12 +100,60 @@ class _EpochBatches:
         return len(self.batches)
 
 
-class _Loader:
-    """Collated batches of given indices: in this process (``workers`` 0), or from one DataLoader whose
-    workers persist over epochs (pinned memory on CUDA)."""
+def _prefetched(make, items, ahead: int):
+    """``make(item)`` for each of ``items``, computed by a background thread up to ``ahead`` items before they
+    are taken (the GIL is released in image decoding, augmentation and torch ops, so loading overlaps the
+    training step); an exception in the thread is raised here, at the item it belongs to. Stops the thread when
+    the consumer stops early."""
+    import queue
+    import threading
+    q: queue.Queue = queue.Queue(maxsize=max(1, ahead))
+    stop = threading.Event()
 
-    def __init__(self, ds: PoseDataset, workers: int, pin: bool):
+    def work():
+        for it in items:
+            if stop.is_set():
+                return
+            try:
+                out = (True, make(it))
+            except BaseException as exc:  # handed to the consumer, which raises it
+                out = (False, exc)
+            while not stop.is_set():
+                try:
+                    q.put(out, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            if not out[0]:
+                return
+        q.put((True, _END))
+
+    th = threading.Thread(target=work, name="innovcnn-prefetch", daemon=True)
+    th.start()
+    try:
+        while True:
+            ok, val = q.get()
+            if not ok:
+                raise val
+            if val is _END:
+                return
+            yield val
+    finally:
+        stop.set()
+        th.join(timeout=5)
+
+
+_END = object()
+
+
+class _Loader:
+    """Collated batches of given indices: in this process (``workers`` 0; with ``prefetch`` > 0 a thread of
+    this process prepares that many batches ahead of the step), or from one DataLoader whose workers persist
+    over epochs (pinned memory on CUDA)."""
+
+    def __init__(self, ds: PoseDataset, workers: int, pin: bool, prefetch: int = 0):
         self.ds, self.workers, self.sampler, self.dl = ds, workers, _EpochBatches(), None
+        self.prefetch = prefetch
         if workers > 0:
             import multiprocessing as mp
 
@@ -123,7 +171,11 @@ class _Loader:
         """Iterate the collated ``batches`` (index arrays) of ``epoch``."""
         self.sampler.epoch, self.sampler.batches = epoch, batches
         if self.dl is None:
-            return (collate([self.ds[(epoch, int(i))] for i in b]) for b in batches)
+            def make(b):
+                return collate([self.ds[(epoch, int(i))] for i in b])
+            if self.prefetch > 0:
+                return _prefetched(make, batches, self.prefetch)
+            return (make(b) for b in batches)
         return iter(self.dl)
 
 

@@ -377,7 +377,7 @@ def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor,
     first_loss = last_loss = last_loss_t = None
     stopped = False
     total_steps = tc.max_steps or None
-    loader = _Loader(ds, workers, pin=dev.type == "cuda")
+    loader = _Loader(ds, workers, pin=dev.type == "cuda", prefetch=tc.prefetch)
     if dev.type == "cuda":
         torch.backends.cudnn.benchmark = True      # fixed input sizes: let cuDNN pick its fastest kernels
     bar = tqdm(total=total_steps, initial=step, unit="step", desc=f"{kind} obj {obj_id}",

@@ -113,3 +113,35 @@ def test_unit_file_round_trip(tmp_path):
     rec = B.read_unit(tmp_path)
     assert p.name == B.UNIT_FILE and rec["unit_ms"] == 912.3 and rec["cpu"] == B.cpu_model()
     assert rec["step"] == B.UNIT_STEP and B.read_unit(tmp_path / "none") is None
+
+
+def test_prefetch_thread_gives_the_same_losses(tiny_data, tmp_path):
+    """Loading the next batch in a thread (prefetch 1, the default) trains on exactly what loading in the step
+    does (prefetch 0): the same losses to the bit, and the time the steps waited for data is recorded."""
+    a = train("pvnet", tiny_data, tmp_path / "a", 1, _cfg(num_threads=1, prefetch=0, max_steps=4), progress=False)
+    b = train("pvnet", tiny_data, tmp_path / "b", 1, _cfg(num_threads=1, prefetch=1, max_steps=4), progress=False)
+    la = [m["loss"] for m in _metrics(tmp_path / "a") if "loss" in m]
+    lb = [m["loss"] for m in _metrics(tmp_path / "b") if "loss" in m]
+    assert len(la) == 4 and la == lb
+    assert a["data_wait_s"] >= 0 and b["data_wait_s"] >= 0
+
+
+def test_prefetched_raises_where_the_item_failed_and_stops_early():
+    import threading
+
+    from innovcnn.loader import _prefetched
+
+    def make(i):
+        if i == 2:
+            raise ValueError("bad item 2")
+        return i * 10
+
+    got = []
+    with pytest.raises(ValueError, match="bad item 2"):
+        for v in _prefetched(make, range(5), 1):
+            got.append(v)
+    assert got == [0, 10]
+    gen = _prefetched(lambda i: i, range(1000), 2)
+    assert [next(gen), next(gen)] == [0, 1]
+    gen.close()                                                   # the consumer stops: the thread ends
+    assert not any(t.name == "innovcnn-prefetch" and t.is_alive() for t in threading.enumerate())

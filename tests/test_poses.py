@@ -133,6 +133,23 @@ def test_elevation_band_uniform_in_sin():
     assert stats.kstest(elev, stats.uniform(10.0, 50.0).cdf).pvalue < 1e-3
 
 
+def test_azimuth_band_uniform_and_the_full_turn_unchanged():
+    s = samples(sphere(azimuth_deg=(-60.0, 30.0)), 2000, seed=4)
+    views = np.array([viewpoint_direction(p.R_m2c, p.t_m2c) for p in s])
+    azim = np.degrees(np.arctan2(views[:, 1], views[:, 0]))         # recovered from the pose alone
+    assert azim.min() >= -60.0 - 1e-6 and azim.max() <= 30.0 + 1e-6
+    assert stats.kstest(azim, stats.uniform(-60.0, 90.0).cdf).pvalue > 1e-3
+    # the default band is the full turn, drawn exactly as before the band existed: the same poses, bit for bit
+    a, b = samples(sphere(), 50, seed=5), samples(sphere(azimuth_deg=(-180.0, 180.0)), 50, seed=5)
+    rng = np.random.default_rng(5)
+    s0, s1 = np.sin(np.deg2rad((-90.0, 90.0)))
+    rng.uniform(s0, s1)
+    assert a[0].azimuth_rad == rng.uniform(-np.pi, np.pi)         # the first draw's azimuth, by hand
+    assert all(np.array_equal(x.R_m2c, y.R_m2c) and np.array_equal(x.t_m2c, y.t_m2c) for x, y in zip(a, b))
+    with pytest.raises(PoseSamplingError):
+        sphere(azimuth_deg=(30.0, -30.0))
+
+
 def test_center_distance_and_visibility(full_sphere):
     sampler = sphere()
     u0, v0, u1, v1 = 0.15 * W - 0.5, 0.15 * H - 0.5, 0.85 * W - 0.5, 0.85 * H - 0.5
