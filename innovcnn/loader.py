@@ -110,6 +110,16 @@ def _prefetched(make, items, ahead: int):
     q: queue.Queue = queue.Queue(maxsize=max(1, ahead))
     stop = threading.Event()
 
+    def put(out) -> bool:
+        """Hand ``out`` over unless the consumer has stopped; False when it has."""
+        while not stop.is_set():
+            try:
+                q.put(out, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
     def work():
         for it in items:
             if stop.is_set():
@@ -118,15 +128,9 @@ def _prefetched(make, items, ahead: int):
                 out = (True, make(it))
             except BaseException as exc:  # handed to the consumer, which raises it
                 out = (False, exc)
-            while not stop.is_set():
-                try:
-                    q.put(out, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
-            if not out[0]:
+            if not put(out) or not out[0]:
                 return
-        q.put((True, _END))
+        put((True, _END))
 
     th = threading.Thread(target=work, name="innovcnn-prefetch", daemon=True)
     th.start()

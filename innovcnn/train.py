@@ -310,14 +310,19 @@ class _Clock:
     def batches(self, it, dev: torch.device):
         """The batches of ``it`` on ``dev`` (:func:`_stack`), the time spent waiting for each added to data_s."""
         it = iter(it)
-        while True:
-            t = time.perf_counter()
-            try:
-                b = _stack(next(it), dev)
-            except StopIteration:
-                return
-            self.data_s += time.perf_counter() - t
-            yield b
+        try:
+            while True:
+                t = time.perf_counter()
+                try:
+                    b = _stack(next(it), dev)
+                except StopIteration:
+                    return
+                self.data_s += time.perf_counter() - t
+                yield b
+        finally:                       # a loop left early stops the loader's prefetch thread now
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
 
 
 def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor, rdir, ckpt_path, workers,
@@ -391,7 +396,8 @@ def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor,
             start_b = batch0 if epoch == epoch0 else 0
             model.train()
             run_loss, run_n = 0.0, 0
-            for bi, b in enumerate(clock.batches(loader.epoch(epoch, batches[start_b:]), dev), start=start_b):
+            epoch_batches = clock.batches(loader.epoch(epoch, batches[start_b:]), dev)
+            for bi, b in enumerate(epoch_batches, start=start_b):
                 lr = learning_rate(tc, epoch, step, spe) * lr_factor
                 for g in optimizer.param_groups:
                     g["lr"] = lr
@@ -454,6 +460,7 @@ def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor,
                                                                       "batch_in_epoch": bi + 1,
                                                                       "budget": budget(step)}, scaler)
                     break
+            epoch_batches.close()
             if stopped:
                 break
             validating = bool(tc.val_every and (epoch + 1) % tc.val_every == 0)

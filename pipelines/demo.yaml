@@ -1,9 +1,12 @@
 # The embedded default: the project's three demo objects (assets/objects), procedural backgrounds, sized so
 # that `innovcnn run pipelines/demo.yaml` (generate -> train PVNet -> train the Innovation CNN -> evaluate)
-# finishes within 20 minutes on a 2-core CPU. The recipe of pipelines/accuracy.yaml at a quarter of its
-# budget: one object trained (the other two occlude it in the test images and fill the fused training images),
-# bf16 autocast + channels_last where the CPU has bf16 units, a cosine schedule ending at its floor, and the
-# zoomed second pass on a crop around PVNet's own mask. The paper-sized run is pipelines/linemod.yaml on a GPU.
+# finishes within 2,200 budget units (20 minutes where the unit takes 550 ms; bench/train_step.py measures it)
+# on a 2-core CPU with no GPU and no pretrained weights. The problem is chosen so that this budget learns it:
+# object 1 seen from a third of the turn (azimuth -60..60 deg), an elevation band of 20..40 deg, in-plane
+# angles within +-10 deg and distances within +-5% of 360 mm, the object large in the zoomed crop; the other
+# two objects fill the fused training images and occlude it in `val` and `test`, which are drawn from the same
+# ranges. LINEMOD asks for every view at 0.5-1.1 m, which takes the GPU recipe of pipelines/linemod.yaml;
+# pipelines/accuracy.yaml is the harder CPU problem. The PVNet recipe was chosen on `val` (README, "The demo").
 # Paths are relative to this file.
 seed: 0
 output: ../out/demo
@@ -19,39 +22,46 @@ keypoints: {num_fps: 8, include_center: true}
 render: {msaa: false}
 poses:
   sampler: sphere
-  elevation_deg: [0.0, 60.0]
-  distance_mm: [300.0, 420.0]
+  elevation_deg: [20.0, 40.0]
+  azimuth_deg: [-60.0, 60.0]
+  inplane_deg: [-10.0, 10.0]
+  distance_mm: [342.0, 378.0]
   min_visible_fraction: 0.9
 backgrounds: {source: procedural}
-train_render: {count: 2000}
-train_fuse: {count: 2000}
+train_render: {count: 1500}
+train_fuse: {count: 1500}
 val: {count: 100}
 test: {count: 100}
 generate: {workers: 2, scene_size: 200, shard_size: 50}
 pvnet:
-  max_steps: 2500
+  max_steps: 1200
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
   lr_min: 0.00001
   warmup_steps: 100
+  loss_norm: batch
+  loss_beta: 0.0
   height: 96
   width: 128
   net_width: 0.5
   val_every: 0
-  val_every_steps: 500
+  val_every_steps: 600
   val_images: 50
   num_workers: 0
+  num_threads: 0
+  prefetch: 1
   objects: [1]
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
   zoom: {prob: 0.7, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
 innov:
-  max_steps: 400
+  max_steps: 140
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
+  loss_beta: 0.0
   lr_min: 0.00001
-  warmup_steps: 50
+  warmup_steps: 20
   height: 96
   width: 128
   net_width: 0.5

@@ -3,6 +3,7 @@ training run observes, and every run's budget reaches results.json and the repor
 import dataclasses
 import json
 import shutil
+import threading
 
 import pytest
 import torch
@@ -11,6 +12,7 @@ from bop_fixture import write_tiny_bop
 from innovcnn import budget as B
 from innovcnn.config import EvaluateConfig, PVNetTrainConfig
 from innovcnn.evaluate import evaluate_object
+from innovcnn.loader import _prefetched
 from innovcnn.report import write_report
 from innovcnn.train import train
 
@@ -124,12 +126,11 @@ def test_prefetch_thread_gives_the_same_losses(tiny_data, tmp_path):
     lb = [m["loss"] for m in _metrics(tmp_path / "b") if "loss" in m]
     assert len(la) == 4 and la == lb
     assert a["data_wait_s"] >= 0 and b["data_wait_s"] >= 0
+    # the run's prefetch thread has ended with it
+    assert not any(t.name == "innovcnn-prefetch" and t.is_alive() for t in threading.enumerate())
 
 
 def test_prefetched_raises_where_the_item_failed_and_stops_early():
-    import threading
-
-    from innovcnn.loader import _prefetched
 
     def make(i):
         if i == 2:
@@ -141,7 +142,12 @@ def test_prefetched_raises_where_the_item_failed_and_stops_early():
         for v in _prefetched(make, range(5), 1):
             got.append(v)
     assert got == [0, 10]
-    gen = _prefetched(lambda i: i, range(1000), 2)
-    assert [next(gen), next(gen)] == [0, 1]
-    gen.close()                                                   # the consumer stops: the thread ends
-    assert not any(t.name == "innovcnn-prefetch" and t.is_alive() for t in threading.enumerate())
+    def alive():
+        return sum(t.name == "innovcnn-prefetch" and t.is_alive() for t in threading.enumerate())
+
+    before = alive()
+    for n_items in (1000, 3):                 # stopped while the thread still loads, or after it has finished
+        gen = _prefetched(lambda i: i, range(n_items), 2)
+        assert [next(gen), next(gen)] == [0, 1]
+        gen.close()                                               # the consumer stops: the thread ends
+        assert alive() == before
