@@ -38,7 +38,7 @@ from innovcnn.checkpoints import RUN_NEUTRAL_KEYS, resolve_device, run_dir  # no
 from innovcnn.config import load_sections  # noqa: E402
 from innovcnn.evaluate import evaluate_object  # noqa: E402
 from innovcnn.pipeline import evaluate_stage, object_ids, runs_root, train_stage  # noqa: E402
-from innovcnn.report import summarize  # noqa: E402
+from innovcnn.report import finish_figure, summarize  # noqa: E402
 
 
 def _f(v, nd=2):
@@ -114,12 +114,7 @@ def plot_val_curve(curves: dict, path: Path, unit_ms: float | None) -> bool:
     for a, ylabel in zip(axes, ("val ADD(-S) AUC (0-0.5 d)", "val ADD(-S) % (0.1 d)")):
         a.set_xlabel(f"training budget (units of {unit_ms:.0f} ms)" if unit_ms else "training budget (minutes)")
         a.set_ylabel(ylabel)
-        a.grid(alpha=0.3)
-        a.legend()
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    finish_figure(fig, axes, path)
     return True
 
 

@@ -126,11 +126,18 @@ def main():
     write_tiny_bop(data, n_images=64, split="train_render", seed=1, size=(480, 640))
     print("\n| size | step | threads | ms per step | waits for data ms | speed-up over eager fp32 NCHW | "
           "over eager fp32 channels_last | compile warm-up s |\n|---|---|---|---|---|---|---|---|", flush=True)
+    measured = {}
     for size in args.sizes:
         cfg = load_pipeline(SIZES[size])
         pv = load_sections(cfg, str(SIZES[size]))[0]
         B, H, W, width = pv.batch_size, pv.height, pv.width, pv.net_width
         label = f"{size} ({H}x{W}, width {width}, batch {B})"
+        key = (B, H, W, width, pv.num_workers, pv.prefetch, pv.compile, pv.precision)
+        if key in measured:                      # the same step and loader as a size already measured
+            print(f"| {label} | the same step and settings as {measured[key]}: the rows above | | | | | | |",
+                  flush=True)
+            continue
+        measured[key] = size
         threads = resolve_threads(0, 0)
         torch.set_num_threads(threads)
         fp32 = resolve_precision("fp32", dev, False)
@@ -148,6 +155,9 @@ def main():
             ms, warm = fixed_batch_ms("pvnet", B, H, W, width, fp32_cl, True, args.steps, dev)
             row("compiled fp32 channels_last, fixed batch", ms, threads, warm=f"{warm:.0f}")
         variants = [("trainer, the pipeline's settings (the default)", {})]
+        if pv.num_workers == 0:
+            variants.append(("trainer, loading in the step", {"prefetch": 0}) if pv.prefetch else
+                            ("trainer, a prefetch thread", {"prefetch": 1}))
         for w in (0, 1):
             if w != pv.num_workers:
                 variants.append((f"trainer, num_workers {w}", {"num_workers": w}))
@@ -156,7 +166,8 @@ def main():
         for name, over in variants:
             tc = dataclasses.replace(pv, **over)
             r = trainer_ms(data, tc, args.trainer_steps, args.device)
-            row(f"{name}: workers {tc.num_workers}, compile {tc.compile}, {tc.precision}", r["ms"], r["threads"],
+            row(f"{name}: workers {tc.num_workers}, prefetch {tc.prefetch}, compile {tc.compile}, {tc.precision}",
+                r["ms"], r["threads"],
                 wait=f"{r['wait_ms']:.0f}", warm=f"{r['first_steps_s']:.0f} (6 steps)" if tc.compile else "")
     if args.precisions:
         print("\n| model | batch | precision | memory format | ms per step | speed-up over fp32 NCHW |\n"

@@ -177,14 +177,20 @@ def plot_curves(summaries: list, path: Path, names: dict | None = None) -> bool:
     axes[0].set_ylabel("ADD(-S) %")
     axes[1].set_xlabel("interpolation distance rho = alpha t")
     axes[1].set_ylabel("SD decrease %")
+    finish_figure(fig, axes, path)
+    return True
+
+
+def finish_figure(fig, axes, path: Path, dpi: int = 120) -> None:
+    """Grid and legend on each of ``axes``, then ``fig`` saved to ``path`` (folders made) and closed."""
+    import matplotlib.pyplot as plt
     for a in axes:
         a.grid(alpha=0.3)
         a.legend()
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
-    return True
 
 
 def write_overlays(overlays: list, obj, out_dir: Path, obj_id: int) -> list:

@@ -1,13 +1,15 @@
 # The CPU accuracy check of bench/accuracy.py: PVNet against PVNet + Innovation CNN on the occluded `test`
 # split, sized for a 2-core CPU. One object trained (the other two are in every test image as occluders and
-# in the fused training images); objects nearer the camera than LINEMOD, an elevation band, milder
-# augmentation. The levers (see README, "Accuracy on a CPU"): bf16 autocast and channels_last (auto on a CPU
-# with AMX / AVX-512 BF16; fp32 + channels_last elsewhere), 12,000 training images of the object, a cosine
-# schedule that reaches its floor at max_steps, the zoomed second pass (70% of the training samples are crops
-# around the object's box; at test time PVNet runs again on such a crop around its own first-pass mask), and
-# clean-pvnet's loss normalisation over the batch (loss_norm: batch, chosen on `val` against the per-image
-# normalisation: final val AUC 0.303 against 0.271). PVNet's 5,000 steps took 108-115 minutes on one AVX2
-# core in fp32. Settings are chosen on `val`; `test` is only reported. Paths are relative to this file.
+# in the fused training images); objects nearer the camera than LINEMOD, an elevation band, every azimuth and
+# in-plane angle: the harder problem next to pipelines/demo.yaml. The budget: at most 13,000 budget units of
+# PVNet training (120 minutes where the unit takes 550 ms; innovcnn.budget), on both cores (num_threads 0,
+# the loader's prefetch thread). The recipe is the demo's learning-efficiency study's choice on `val` (the L1
+# field loss, loss_beta 0, against smooth-L1; README, "The demo"), with clean-pvnet's loss normalisation over
+# the batch (loss_norm: batch, chosen on this problem's `val` in session 4: final val AUC 0.303 against 0.271),
+# bf16 autocast and channels_last where the CPU has bf16 units (fp32 + channels_last elsewhere), a cosine
+# schedule that reaches its floor at max_steps and the zoomed second pass (70% of the training samples are
+# crops around the object's box; at test time PVNet runs again on such a crop around its own first-pass mask).
+# Settings are chosen on `val`; `test` is only reported. Paths are relative to this file.
 seed: 1
 output: ../out/accuracy
 camera:
@@ -33,7 +35,8 @@ test: {count: 300}
 generate: {workers: 2, scene_size: 200, shard_size: 50}
 pvnet:
   loss_norm: batch
-  max_steps: 5000
+  loss_beta: 0.0
+  max_steps: 12000
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
@@ -43,9 +46,11 @@ pvnet:
   width: 128
   net_width: 0.5
   val_every: 0
-  val_every_steps: 800
+  val_every_steps: 1500
   val_images: 100
   num_workers: 0
+  num_threads: 0
+  prefetch: 1
   objects: [1]
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
   zoom: {prob: 0.7, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
@@ -54,6 +59,7 @@ innov:
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
+  loss_beta: 0.0
   lr_min: 0.00001
   warmup_steps: 100
   height: 96
