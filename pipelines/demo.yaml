@@ -75,7 +75,8 @@ innov:
   gamma: 10.0
 evaluate:
   objects: [1]
-  alpha: 0.1
+  pnp: iterative       # chosen on val: PVNet ADD(-S) 66% / AUC 0.802 against 49% / 0.735 for pnp: uncertainty
+  alpha: 0.05          # chosen on val with pnp: iterative (0.05 / 0.1 / 0.2: PVNet + Innovation 62 / 51 / 36%)
   t_max: 12
   record_every: 2
   overlays: 4
