@@ -239,11 +239,17 @@ def _ddp_wait_group(device: str):
 
 def _measure_unit(runs: Path, device: str) -> float | None:
     """On a CPU: this machine's budget unit (:func:`innovcnn.budget.measure_unit_ms`, about 10 s), recorded in
-    ``RUNS/budget_unit.json`` so that the report gives training budgets in units; None on a GPU."""
-    from .budget import measure_unit_ms, write_unit
+    ``RUNS/budget_unit.json`` so that the report gives training budgets in units; None on a GPU. A unit already
+    recorded there on this CPU model is kept: it was measured when the runs of that folder began, and a unit
+    measured later would convert their training time with another moment's speed of a shared machine."""
+    from .budget import cpu_model, measure_unit_ms, read_unit, write_unit
     from .checkpoints import resolve_device
     if resolve_device(device).type != "cpu":
         return None
+    known = read_unit(runs)
+    if known and known.get("cpu") == cpu_model():
+        log.info("budget unit: %.0f ms, as recorded in %s", known["unit_ms"], runs)
+        return float(known["unit_ms"])
     ms = measure_unit_ms()
     write_unit(runs, ms)
     log.info("budget unit on this machine: %.0f ms (eager fp32 channels_last PVNet step, 96x128, batch 16)", ms)
