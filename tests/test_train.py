@@ -183,8 +183,10 @@ def test_ddp_with_torchrun_splits_the_data(tiny_data, tmp_path):
 
 def test_persistent_workers_give_the_in_process_batches(tiny_data, tmp_path):
     """DataLoader workers that live across epochs draw each epoch's augmentation ((epoch, index) keys), so two
-    workers train the very weights that loading in this process does, past an epoch boundary."""
-    c0 = _cfg(max_steps=10, num_workers=0)
+    workers train the very weights that loading in this process does, past an epoch boundary. The intra-op
+    threads are pinned: num_threads 0 would give the in-process run two threads and the one with two workers one,
+    and a different thread count may sum the convolutions' floats in another order."""
+    c0 = _cfg(max_steps=10, num_workers=0, num_threads=1)
     c0.augment = dataclasses.replace(c0.augment, enable=True)
     c2 = dataclasses.replace(c0, num_workers=2)
     train("pvnet", tiny_data, tmp_path / "w0", 1, c0, progress=False)          # 8 batches an epoch: 2 epochs
