@@ -13,8 +13,8 @@ Training time is given in minutes and in budget units (:mod:`innovcnn.budget`, m
 CPU); the val curve is also drawn, against units, in ``RUNS/report/val_curve.png``.
 
 ``--study``: runs folders of other recipes (each trained with ``innovcnn train`` on the same data, for the same
-budget): their val records side by side and ranked by val AUC at the last step they all reached (the
-learning-efficiency study; ``--study-only`` prints just that).
+budget): their val records side by side and ranked by val AUC at the training time they all reached (equal
+budget where a step costs differently; the learning-efficiency study; ``--study-only`` prints just that).
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 from datagen.cli import setup_logging  # noqa: E402
 from datagen.config import load_pipeline, to_dict  # noqa: E402
 from datagen.generate import generate  # noqa: E402
-from innovcnn.budget import cpu_model, format_budget, measure_unit_ms, read_unit, write_unit  # noqa: E402
+from innovcnn.budget import cpu_model, format_budget, read_unit, recorded_unit  # noqa: E402
 from innovcnn.checkpoints import RUN_NEUTRAL_KEYS, resolve_device, run_dir  # noqa: E402
 from innovcnn.config import load_sections  # noqa: E402
 from innovcnn.evaluate import evaluate_object  # noqa: E402
@@ -136,11 +136,7 @@ def main():
     cfg = load_pipeline(args.pipeline)
     pv, inn, ev = load_sections(cfg, args.pipeline)
     runs = runs_root(cfg)
-    unit = read_unit(runs)
-    if unit is None and resolve_device(args.device or pv.device).type == "cpu":
-        write_unit(runs, measure_unit_ms())
-        unit = read_unit(runs)
-    unit_ms = unit["unit_ms"] if unit else None
+    unit_ms = recorded_unit(runs, resolve_device(args.device or pv.device))
     print(f"budget unit: {unit_ms} ms on {cpu_model()}" if unit_ms else "budget unit: not measured (GPU)")
     timings = {}
     t = time.perf_counter()

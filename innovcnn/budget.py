@@ -14,6 +14,7 @@ where the unit of the machine that trained is known (``RUNS/budget_unit.json``, 
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -23,8 +24,8 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-__all__ = ["UNIT_STEP", "cpu_model", "available_cores", "resolve_threads", "measure_unit_ms", "budget_record",
-           "write_unit", "read_unit", "UNIT_FILE", "format_budget", "with_units"]
+__all__ = ["UNIT_STEP", "cpu_model", "available_cores", "cores_per_rank", "resolve_threads", "measure_unit_ms",
+           "budget_record", "write_unit", "read_unit", "recorded_unit", "UNIT_FILE", "format_budget", "with_units"]
 
 #: the reference step of the budget unit
 UNIT_STEP = {"model": "pvnet", "height": 96, "width": 128, "net_width": 0.5, "batch": 16, "num_keypoints": 9,
@@ -32,8 +33,9 @@ UNIT_STEP = {"model": "pvnet", "height": 96, "width": 128, "net_width": 0.5, "ba
 UNIT_FILE = "budget_unit.json"
 
 
+@functools.lru_cache(maxsize=1)
 def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``'s first ``model name``), else what ``platform`` says."""
+    """The CPU's model name (``/proc/cpuinfo``'s first ``model name``), else what ``platform`` says; read once."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.lower().startswith("model name"):
@@ -50,14 +52,18 @@ def available_cores() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+def cores_per_rank() -> int:
+    """The cores this process may use divided by the ranks on this machine (``LOCAL_WORLD_SIZE``), at least 1."""
+    return max(1, available_cores() // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1"))))
+
+
 def resolve_threads(num_threads: int, loader_workers: int) -> int:
     """Intra-op threads of one training run: ``num_threads`` when > 0; for 0 (auto) the cores this process
     may use, divided by the ranks on this machine (``LOCAL_WORLD_SIZE``), less one per loader worker process
     (each keeps a core busy), at least 1, and no more than ``OMP_NUM_THREADS`` where that is set."""
     if num_threads > 0:
         return int(num_threads)
-    ranks = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
-    n = max(1, available_cores() // ranks - max(0, loader_workers))
+    n = max(1, cores_per_rank() - max(0, loader_workers))
     omp = os.environ.get("OMP_NUM_THREADS", "")
     return min(n, int(omp)) if omp.isdigit() and int(omp) > 0 else n
 
@@ -116,6 +122,24 @@ def read_unit(runs: str | Path | None) -> dict | None:
         return rec if float(rec.get("unit_ms", 0)) > 0 else None
     except (OSError, ValueError, TypeError, AttributeError):
         return None
+
+
+def recorded_unit(runs: str | Path, device) -> float | None:
+    """The budget unit (ms) of the runs folder ``runs`` on a CPU ``device``: the one ``RUNS/budget_unit.json``
+    recorded on this CPU model, kept because it was measured when the folder's runs began (a unit measured later
+    would convert their training time with another moment's speed of a shared machine); else measured now
+    (:func:`measure_unit_ms`, about 10 s) and recorded. None on a GPU."""
+    import torch
+    if torch.device(device).type != "cpu":
+        return None
+    known = read_unit(runs)
+    if known and known.get("cpu") == cpu_model():
+        log.info("budget unit: %.0f ms, as recorded in %s", known["unit_ms"], runs)
+        return float(known["unit_ms"])
+    ms = measure_unit_ms()
+    write_unit(runs, ms)
+    log.info("budget unit on this machine: %.0f ms (eager fp32 channels_last PVNet step, 96x128, batch 16)", ms)
+    return ms
 
 
 def budget_record(steps: int, train_s: float, threads: int, precision: str, compiled: bool, device: str,

@@ -11,6 +11,7 @@ import os
 import numpy as np
 import torch
 
+from .budget import cores_per_rank
 from .data import PoseDataset
 from .errors import TrainError
 from .fields import vector_field_torch
@@ -52,8 +53,7 @@ def loader_workers(num_workers: int) -> int:
     the ranks on this machine (``LOCAL_WORLD_SIZE``), less one for the rank itself, at least 1."""
     if num_workers >= 0:
         return num_workers
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, cores // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1"))) - 1)
+    return max(1, cores_per_rank() - 1)
 
 
 def _barrier(world: int) -> None:

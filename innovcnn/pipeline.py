@@ -237,35 +237,20 @@ def _ddp_wait_group(device: str):
     return rank, dist.new_group(backend="gloo", timeout=timedelta(hours=48))
 
 
-def _measure_unit(runs: Path, device: str) -> float | None:
-    """On a CPU: this machine's budget unit (:func:`innovcnn.budget.measure_unit_ms`, about 10 s), recorded in
-    ``RUNS/budget_unit.json`` so that the report gives training budgets in units; None on a GPU. A unit already
-    recorded there on this CPU model is kept: it was measured when the runs of that folder began, and a unit
-    measured later would convert their training time with another moment's speed of a shared machine."""
-    from .budget import cpu_model, measure_unit_ms, read_unit, write_unit
-    from .checkpoints import resolve_device
-    if resolve_device(device).type != "cpu":
-        return None
-    known = read_unit(runs)
-    if known and known.get("cpu") == cpu_model():
-        log.info("budget unit: %.0f ms, as recorded in %s", known["unit_ms"], runs)
-        return float(known["unit_ms"])
-    ms = measure_unit_ms()
-    write_unit(runs, ms)
-    log.info("budget unit on this machine: %.0f ms (eager fp32 channels_last PVNet step, 96x128, batch 16)", ms)
-    return ms
-
-
 def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, progress: bool = True) -> dict:
-    """generate -> train PVNet -> train Innovation -> evaluate, each resuming."""
+    """generate -> train PVNet -> train Innovation -> evaluate, each resuming; on a CPU the budget unit first
+    (:func:`innovcnn.budget.recorded_unit`), so that the report gives training budgets in units."""
     from datagen.generate import generate
+
+    from .budget import recorded_unit
+    from .checkpoints import resolve_device
     pv, _, _ = load_sections(cfg, where)            # fail on a bad section before hours of generation
     data = Path(cfg.output)
     runs = runs_root(cfg)
     t0 = time.perf_counter()
     timings = {}
     rank, wait = _ddp_wait_group(device or pv.device)
-    unit = _measure_unit(runs, device or pv.device) if rank == 0 else None
+    unit = recorded_unit(runs, resolve_device(device or pv.device)) if rank == 0 else None
     if rank == 0:                                   # under torchrun only rank 0 generates; the others wait
         gen_summary = generate(cfg, out=data, resume=True, progress=progress)
         timings["generate_s"] = gen_summary["seconds"]

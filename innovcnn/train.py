@@ -372,7 +372,7 @@ def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor,
     steps0 = step
     prior_s = float((obj or {}).get("meta", {}).get("budget", {}).get("train_s", 0.0))   # before a resume
 
-    saved: dict = {}                   # the budget of the last checkpoint, which the summary repeats
+    saved: dict = {}                   # the budget of the last checkpoint (saved at the last step), for the summary
 
     def budget(steps_now: int) -> dict:
         saved["budget"] = budget_record(steps_now, prior_s + time.perf_counter() - t_start - clock.val_s, threads,
@@ -490,7 +490,7 @@ def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor,
                "first_loss": first_loss, "last_loss": last_loss, "checkpoint": str(ckpt_path), "samples": len(ds),
                "threads": threads, "loader_workers": workers, "data_wait_s": round(clock.data_s, 1),
                "steps_this_run": step - steps0,
-               "budget": saved["budget"] if saved.get("budget", {}).get("steps") == step else budget(step)}
+               "budget": saved.get("budget") or budget(step)}
     log.info("%s object %d: %d steps in %.1f s on %s, loss %.4g -> %.4g", kind, obj_id, step, secs, dev,
              first_loss or float("nan"), last_loss or float("nan"))
     return summary

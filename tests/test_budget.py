@@ -153,16 +153,15 @@ def test_prefetched_raises_where_the_item_failed_and_stops_early():
         assert alive() == before
 
 
-def test_run_keeps_the_unit_its_runs_were_trained_under(tmp_path, monkeypatch):
+def test_the_unit_of_a_runs_folder_is_kept(tmp_path, monkeypatch):
     """`innovcnn run` measures the unit once per runs folder: a unit recorded on this CPU model is kept (a later
     measurement of a shared machine would convert the same training time with another speed); a unit of
     another CPU model is measured again."""
-    from innovcnn import pipeline
     B.write_unit(tmp_path, 1152.7)
     monkeypatch.setattr(B, "measure_unit_ms", lambda: pytest.fail("measured again"))
-    assert pipeline._measure_unit(tmp_path, "cpu") == 1152.7
+    assert B.recorded_unit(tmp_path, "cpu") == 1152.7
     rec = json.loads((tmp_path / B.UNIT_FILE).read_text())
     rec["cpu"] = "another CPU"
     (tmp_path / B.UNIT_FILE).write_text(json.dumps(rec))
     monkeypatch.setattr(B, "measure_unit_ms", lambda: 500.0)
-    assert pipeline._measure_unit(tmp_path, "cpu") == 500.0 and B.read_unit(tmp_path)["cpu"] == B.cpu_model()
+    assert B.recorded_unit(tmp_path, "cpu") == 500.0 and B.read_unit(tmp_path)["cpu"] == B.cpu_model()
