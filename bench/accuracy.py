@@ -124,6 +124,8 @@ def main():
     ap.add_argument("--device", default=None)
     ap.add_argument("--alphas", type=float, nargs="+", default=[0.05, 0.1, 0.2],
                     help="test-time refinement steps tried on val; the best val AUC is used on test")
+    ap.add_argument("--pnps", nargs="+", default=["iterative", "uncertainty"],
+                    help="PnP solvers tried on val; the best PVNet val AUC is used on test")
     ap.add_argument("--val-images", type=int, default=100)
     ap.add_argument("--study", nargs="*", default=[], help="runs folders of other recipes, for the study table")
     ap.add_argument("--study-only", nargs="+", default=None, help="print the study table of these runs folders")
@@ -146,26 +148,30 @@ def main():
         t = time.perf_counter()
         train_stage(cfg, kind, Path(cfg.output), runs, device=args.device, where=args.pipeline, progress=False)
         timings[f"train_{kind}_s"] = round(time.perf_counter() - t, 1)
-    # the refinement step is chosen on val (never on test): ADD(-S) AUC of PVNet + Innovation per alpha
+    # the PnP solver and the refinement step are chosen on val (never on test): the solver by PVNet's ADD(-S)
+    # AUC, then alpha by PVNet + Innovation's AUC with that solver
     t = time.perf_counter()
-    choice = []
-    for alpha in args.alphas:
-        evv = dataclasses.replace(ev, split="val", alpha=alpha, max_images=args.val_images, overlays=0)
-        aucs = []
-        for oid in object_ids(cfg, ev.objects):
-            r = evaluate_object(cfg.output, oid, run_dir(runs, "pvnet", oid) / "checkpoint.pt", evv,
-                                innov_ckpt=run_dir(runs, "innov", oid) / "checkpoint.pt", device=args.device,
-                                progress=False)
-            aucs.append(summarize(r)["innov"]["auc"])
-        choice.append((float(np.mean(aucs)), alpha))
-        print(f"val: alpha {alpha}: PVNet + Innovation ADD(-S) AUC {np.mean(aucs):.3f}", flush=True)
-    best_alpha = max(choice)[1]
-    cfg.evaluate = {**cfg.evaluate, "alpha": best_alpha}
-    ev = dataclasses.replace(ev, alpha=best_alpha)
-    timings["select_alpha_s"] = round(time.perf_counter() - t, 1)
+    grid = {}
+    for pnp in args.pnps:
+        for alpha in args.alphas:
+            evv = dataclasses.replace(ev, split="val", pnp=pnp, alpha=alpha, max_images=args.val_images, overlays=0)
+            sums = [summarize(evaluate_object(cfg.output, oid, run_dir(runs, "pvnet", oid) / "checkpoint.pt", evv,
+                                              innov_ckpt=run_dir(runs, "innov", oid) / "checkpoint.pt",
+                                              device=args.device, progress=False))
+                    for oid in object_ids(cfg, ev.objects)]
+            grid[pnp, alpha] = (float(np.mean([s["pvnet"]["auc"] for s in sums])),
+                                float(np.mean([s["innov"]["auc"] for s in sums])))
+            print(f"val: pnp {pnp}, alpha {alpha}: ADD(-S) AUC PVNet {grid[pnp, alpha][0]:.3f}, "
+                  f"PVNet + Innovation {grid[pnp, alpha][1]:.3f}", flush=True)
+    best_pnp = max(args.pnps, key=lambda p: (grid[p, args.alphas[0]][0], p == ev.pnp))
+    best_alpha = max(args.alphas, key=lambda a: grid[best_pnp, a][1])
+    cfg.evaluate = {**cfg.evaluate, "pnp": best_pnp, "alpha": best_alpha}
+    ev = dataclasses.replace(ev, pnp=best_pnp, alpha=best_alpha)
+    timings["select_on_val_s"] = round(time.perf_counter() - t, 1)
     t = time.perf_counter()
     rep = evaluate_stage(cfg, Path(cfg.output), runs, device=args.device, where=args.pipeline, progress=False,
-                         extra_settings={"timings": timings, "alpha_chosen_on_val": best_alpha})
+                         extra_settings={"timings": timings, "chosen_on_val": {"pnp": best_pnp,
+                                                                              "alpha": best_alpha}})
     timings["evaluate_s"] = round(time.perf_counter() - t, 1)
     res = {"summaries": rep["summaries"], "report": rep["report"], "timings": timings}
     print(f"pipeline: {args.pipeline}")
@@ -177,7 +183,8 @@ def main():
         print(f"{kind}: {tc.height}x{tc.width}, batch {tc.batch_size}, net_width {tc.net_width}, "
               f"precision {tc.precision}, lr {tc.lr} {tc.lr_schedule} to {tc.lr_min}, zoom prob {tc.zoom.prob} "
               f"fill {tc.zoom.fill}; {steps}")
-    print(f"refinement: alpha {ev.alpha} (chosen on val from {args.alphas}), t_max {ev.t_max}, tol {ev.tol}")
+    print(f"pnp: {ev.pnp} (chosen on val from {args.pnps}); refinement: alpha {ev.alpha} (chosen on val from "
+          f"{args.alphas}), t_max {ev.t_max}, tol {ev.tol}")
     print("\n## test\n")
     print("| object | model | ADD(-S) % | AUC | 2D proj % | median ADD(-S) mm | median / d | median kpt err px "
           "(net) | (source) | SD |\n|---|---|---|---|---|---|---|---|---|---|")

@@ -36,7 +36,7 @@ generate: {workers: 2, scene_size: 200, shard_size: 50}
 pvnet:
   loss_norm: batch
   loss_beta: 0.0
-  max_steps: 12000
+  max_steps: 11000       # ~1.17 units a step with loading and val excluded: within 13,000 units
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
@@ -46,7 +46,7 @@ pvnet:
   width: 128
   net_width: 0.5
   val_every: 0
-  val_every_steps: 1500
+  val_every_steps: 1100   # ten points on the val curve
   val_images: 100
   num_workers: 0
   num_threads: 0
@@ -77,7 +77,8 @@ innov:
   gamma: 10.0
 evaluate:
   objects: [1]
-  alpha: 0.1
+  pnp: iterative       # bench/accuracy.py chooses the solver and alpha on val (--pnps, --alphas)
+  alpha: 0.05
   t_max: 12
   record_every: 2
   overlays: 4
