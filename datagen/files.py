@@ -14,22 +14,25 @@ __all__ = ["atomic_write_bytes", "atomic_write_text"]
 
 
 def atomic_write_bytes(path: str | Path, data: bytes, unique: bool = False) -> None:
-    """Write ``data`` to ``path`` (parent folders created); a failure leaves ``path`` as it was."""
+    """Write ``data`` to ``path`` (parent folders created); a failure leaves ``path`` as it was and removes the
+    temporary file. The rename replaces a symbolic link at ``path`` itself, never the file it points to."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if not unique:
         tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-        return
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+        if os.path.islink(tmp):            # a link left at the temporary name: never write through it
+            os.unlink(tmp)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)     # the umask applies, as to open()
+    else:
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
-        os.chmod(tmp, 0o644)
+        if unique:
+            os.chmod(tmp, 0o644)
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException:                  # a full disk or an interrupt: no partial temporary file stays
+        if os.path.lexists(tmp):
             os.unlink(tmp)
         raise
 

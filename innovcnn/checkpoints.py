@@ -7,9 +7,16 @@ Run layout: ``RUN/<model>/obj_XXXXXX/{checkpoint.pt, metrics.jsonl, config.yaml}
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
+import fcntl
+import hashlib
 import io
 import json
+import os
+import pickle
+import warnings
 from pathlib import Path
 
 import torch
@@ -23,8 +30,8 @@ from .errors import TrainError
 from .nets.innovation import InnovationCNN
 from .nets.pvnet import PVNet
 
-__all__ = ["CKPT_VERSION", "RUN_NEUTRAL_KEYS", "config_differences", "data_digest", "resolve_device", "run_dir",
-           "save_checkpoint", "load_checkpoint", "build_model", "model_from_checkpoint"]
+__all__ = ["CKPT_VERSION", "RUN_NEUTRAL_KEYS", "config_differences", "data_digest", "file_digest", "resolve_device",
+           "run_dir", "run_lock", "save_checkpoint", "load_checkpoint", "build_model", "model_from_checkpoint"]
 
 
 CKPT_VERSION = 1
@@ -78,6 +85,59 @@ def run_dir(out: str | Path, model: str, obj_id: int) -> Path:
     return Path(out) / model / f"obj_{obj_id:06d}"
 
 
+def file_digest(path: str | Path) -> str:
+    """sha1 of a file's bytes (a checkpoint's: what a later stage was made from)."""
+    h = hashlib.sha1()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+LOCK_FILE = ".train.lock"
+_held: dict = {}                       # run folder -> [open lock file, depth]: the lock is re-entrant in a process
+
+
+@contextlib.contextmanager
+def run_lock(rdir: str | Path):
+    """Hold ``rdir/.train.lock`` (an exclusive ``flock``) while a run folder is trained: a second training of
+    the same folder, from this host, fails at once naming the folder and the holder's pid. The kernel drops
+    the lock when its process dies, so a run killed with -9 leaves no stale lock. Re-entrant within a
+    process (the stage and ``train`` both take it)."""
+    key = str(Path(rdir).resolve())
+    if key in _held:
+        _held[key][1] += 1
+        try:
+            yield
+        finally:
+            _held[key][1] -= 1
+        return
+    Path(rdir).mkdir(parents=True, exist_ok=True)
+    fh = open(Path(rdir) / LOCK_FILE, "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        fh.seek(0)
+        holder = fh.read().strip() or "?"
+        fh.close()
+        if exc.errno in (errno.EAGAIN, errno.EACCES):
+            raise TrainError(f"{rdir}: in use by another training run (pid {holder}); wait for it or choose "
+                             f"another --out") from None
+        raise
+    fh.seek(0)
+    fh.truncate()
+    fh.write(str(os.getpid()))
+    fh.flush()
+    _held[key] = [fh, 1]
+    try:
+        yield
+    finally:
+        _held[key][1] -= 1
+        if _held[key][1] == 0:
+            del _held[key]
+            fh.close()                 # closing the file releases the lock
+
+
 # ---------------------------------------------------------------------------------------- checkpoints
 
 
@@ -93,7 +153,11 @@ def save_checkpoint(path: Path, model: torch.nn.Module, optimizer, meta: dict, s
         obj["scaler"] = scaler.state_dict()
     buf = io.BytesIO()
     torch.save(obj, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    try:
+        atomic_write_bytes(path, buf.getvalue())
+    except OSError as exc:
+        raise TrainError(f"{path}: cannot write the checkpoint ({exc.strerror or exc}); the previous one, if "
+                         f"any, is kept") from None
 
 
 def load_checkpoint(path: str | Path, kind: str | None = None, map_location="cpu") -> dict:
@@ -103,8 +167,12 @@ def load_checkpoint(path: str | Path, kind: str | None = None, map_location="cpu
     if not path.is_file():
         raise TrainError(f"{path}: checkpoint not found")
     try:
-        obj = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # torch raises several types for corrupt or unsafe files
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            obj = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError:     # the weights-only unpickler met a global: code, not weights
+        raise TrainError(f"{path}: not a checkpoint written by innovcnn (refused: unsafe pickle)") from None
+    except Exception as exc:  # torch raises several types for corrupt or truncated files
         raise TrainError(f"{path}: not a loadable checkpoint ({type(exc).__name__}: "
                          f"{str(exc).splitlines()[0][:160] if str(exc) else ''})") from None
     if not isinstance(obj, dict) or obj.get("format") != "innovcnn-checkpoint" or "model" not in obj:

@@ -68,15 +68,27 @@ def _read_bytes(path: str, what: str) -> np.ndarray:
         raise DatasetError(f"{what} file cannot be read: {path} ({exc.strerror})") from None
 
 
+def _decode(path: str, what: str, flags: int) -> np.ndarray:
+    """cv2.imdecode of a file's bytes; an empty, truncated or foreign file raises :class:`DatasetError`
+    naming it (cv2 itself raises on an empty buffer and returns None on an undecodable one)."""
+    buf = _read_bytes(path, what)
+    if buf.size == 0:
+        raise DatasetError(f"{what} file is empty (0 bytes): {path}")
+    try:
+        img = cv2.imdecode(buf, flags)
+    except cv2.error:
+        img = None
+    if img is None:
+        raise DatasetError(f"{what} file cannot be decoded: {path}")
+    return img
+
+
 def read_image(path: str, reduction: int = 1) -> np.ndarray:
     """Decode an image file to (H, W, 3) uint8 RGB (grayscale replicated). ``reduction`` in (1, 2, 4, 8)
     decodes a JPEG at that fraction of its size in the DCT domain (pixel u centred at source
     ``reduction * u + (reduction - 1) / 2``); other formats must use 1."""
     flags = _REDUCED_FLAGS[reduction] | cv2.IMREAD_IGNORE_ORIENTATION
-    img = cv2.imdecode(_read_bytes(path, "image"), flags)
-    if img is None:
-        raise DatasetError(f"image file cannot be decoded: {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(_decode(path, "image", flags), cv2.COLOR_BGR2RGB)
 
 
 def jpeg_reduction(path: str, src_hw: tuple[int, int], out_hw: tuple[int, int], ratio: float | None = None) -> int:
@@ -94,10 +106,29 @@ def jpeg_reduction(path: str, src_hw: tuple[int, int], out_hw: tuple[int, int], 
 
 def read_mask(path: str) -> np.ndarray:
     """Decode a mask PNG to (H, W) uint8 (nonzero = object)."""
-    m = cv2.imdecode(_read_bytes(path, "mask"), cv2.IMREAD_GRAYSCALE)
-    if m is None:
-        raise DatasetError(f"mask file cannot be decoded: {path}")
-    return m
+    return _decode(path, "mask", cv2.IMREAD_GRAYSCALE)
+
+
+def _check_finite(split_dir: Path, rec, inst) -> None:
+    """Refuse a non-finite pose or camera of a sample, naming the file, scene, image and instance (a NaN
+    there would train to NaN weights or score as a silent miss)."""
+    scene = split_dir / f"{rec.scene_id:06d}"
+    if not np.all(np.isfinite(rec.K)):
+        raise DatasetError(f"{scene / 'scene_camera.json'}: non-finite cam_K for image {rec.im_id}")
+    for name, v in (("cam_R_m2c", inst.R_m2c), ("cam_t_m2c", inst.t_m2c)):
+        if not np.all(np.isfinite(v)):
+            raise DatasetError(f"{scene / 'scene_gt.json'}: non-finite {name} for image {rec.im_id} "
+                               f"instance {inst.inst}")
+
+
+def _check_listed(root: Path, splits: tuple, wanted: frozenset, have: set) -> None:
+    """Refuse an image list that is empty or names an image the splits do not have."""
+    if not wanted:
+        raise DatasetError(f"{root}: the image list is empty (no image of {', '.join(splits)} selected)")
+    missing = sorted(wanted - have)
+    if missing:
+        raise DatasetError(f"{root}: the image list names image {missing[0]}, which {', '.join(splits)} does "
+                           f"not have ({len(missing)} such)")
 
 
 def normalize_image(img: np.ndarray) -> np.ndarray:
@@ -216,6 +247,7 @@ class PoseDataset(Dataset):
                         ids_seen.add(inst.obj_id)
                         if inst.obj_id != self.obj_id:
                             continue
+                        _check_finite(split_dir, rec, inst)
                         if min_visib > 0:
                             vf = inst.info.get("visib_fract")
                             if vf is None:
@@ -234,6 +266,8 @@ class PoseDataset(Dataset):
                         where.append((si, rec.scene_id, rec.im_id, inst.inst))
             except BopError as exc:
                 raise DatasetError(str(exc)) from None
+        if self._image_ids is not None:
+            _check_listed(root, self.splits, self._image_ids, {im for _, _, im in images})
         if not rgb:
             if self.obj_id in ids_seen:
                 raise DatasetError(f"{root}: no instance of object {self.obj_id} with visib_fract >= {min_visib} "

@@ -8,8 +8,10 @@ Run layout: ``RUNS/pvnet/obj_XXXXXX/``, ``RUNS/innov/obj_XXXXXX/``, ``RUNS/repor
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
 import re
 import time
 from pathlib import Path
@@ -17,7 +19,9 @@ from pathlib import Path
 import yaml
 
 from datagen.config import PipelineConfig, resolve_path, to_dict
+from datagen.files import atomic_write_text
 
+from .checkpoints import file_digest, run_lock
 from .config import load_sections
 from .train import TrainError, run_dir, train
 
@@ -51,32 +55,58 @@ def train_stage(cfg: PipelineConfig, kind: str, data: Path, runs: Path, resume: 
     tc = tc or (pv if kind == "pvnet" else inn)
     pvnet_runs = pvnet_runs or runs
     out = {}
+    rank0 = int(os.environ.get("RANK", "0")) == 0
     for oid in object_ids(cfg, tc.objects):
         rdir = run_dir(runs, kind, oid)
-        done = rdir / "done.json"
-        if restart:
-            clear_run(rdir)
-        if done.is_file():
-            check_run_matches(rdir, tc, data)
-            log.info("%s object %d: already trained with these settings (%s)", kind, oid, done)
-            out[oid] = json.loads(done.read_text())
-            continue
-        pvnet_ckpt = run_dir(pvnet_runs, "pvnet", oid) / "checkpoint.pt" if kind == "innov" else None
-        if kind == "innov" and tc.init == "pvnet" and not (run_dir(pvnet_runs, "pvnet", oid) / "done.json").is_file():
-            raise TrainError(f"{run_dir(pvnet_runs, 'pvnet', oid)}: PVNet for object {oid} is not trained yet "
-                             f"(run `innovcnn train ... --model pvnet` first)")
-        summary = train(kind, data, runs, oid, tc, pipeline_dict=to_dict(cfg),
-                        fps=(cfg.keypoints.num_fps, cfg.keypoints.include_center),
-                        resume=resume and (rdir / "checkpoint.pt").exists(), device=device,
-                        pvnet_ckpt=pvnet_ckpt, progress=progress)
-        if summary.get("rank", 0) == 0:   # after train()'s closing barrier: no rank can still fail
-            done.write_text(json.dumps(summary, indent=1))
+        with run_lock(rdir) if rank0 else contextlib.nullcontext():   # from the done check to done.json
+            out[oid] = _train_object(cfg, kind, oid, data, runs, pvnet_runs, tc, resume, restart, device,
+                                     progress)
         _ddp_barrier()                    # and no rank goes on (to a stage that reads done.json) before it exists
-        out[oid] = summary
     return out
 
 
-RUN_FILES = ("checkpoint.pt", "checkpoint.pt.tmp", "metrics.jsonl", "config.yaml", "done.json", "keypoints.json")
+def _train_object(cfg: PipelineConfig, kind: str, oid: int, data: Path, runs: Path, pvnet_runs: Path, tc,
+                  resume: bool, restart: bool, device, progress: bool) -> dict:
+    """One object of :func:`train_stage`: skip a finished run that matches, else train and write done.json."""
+    rdir = run_dir(runs, kind, oid)
+    done = rdir / "done.json"
+    pvnet_ckpt = run_dir(pvnet_runs, "pvnet", oid) / "checkpoint.pt" if kind == "innov" else None
+    if restart:
+        clear_run(rdir)
+    if done.is_file():
+        check_run_matches(rdir, tc, data, pvnet_ckpt if tc_uses_pvnet(kind, tc) else None)
+        log.info("%s object %d: already trained with these settings (%s)", kind, oid, done)
+        return read_run_json(done)
+    if tc_uses_pvnet(kind, tc) and not (run_dir(pvnet_runs, "pvnet", oid) / "done.json").is_file():
+        raise TrainError(f"{run_dir(pvnet_runs, 'pvnet', oid)}: PVNet for object {oid} is not trained yet "
+                         f"(run `innovcnn train ... --model pvnet` first)")
+    summary = train(kind, data, runs, oid, tc, pipeline_dict=to_dict(cfg),
+                    fps=(cfg.keypoints.num_fps, cfg.keypoints.include_center),
+                    resume=resume and (rdir / "checkpoint.pt").exists(), device=device,
+                    pvnet_ckpt=pvnet_ckpt, progress=progress)
+    if summary.get("rank", 0) == 0:       # after train()'s closing barrier: no rank can still fail
+        atomic_write_text(done, json.dumps(summary, indent=1))
+    return summary
+
+
+def tc_uses_pvnet(kind: str, tc) -> bool:
+    """Whether a model of ``kind`` trained with ``tc`` starts from a frozen PVNet (its run depends on one)."""
+    return kind == "innov" and tc.init == "pvnet"
+
+
+def read_run_json(path: Path) -> dict:
+    """A run's JSON file (done.json); an unreadable or truncated one is one line naming it and the way out."""
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise TrainError(f"{path}: unreadable ({type(exc).__name__}); pass --restart to train again") from None
+    if not isinstance(rec, dict):
+        raise TrainError(f"{path}: not a run record (a JSON object); pass --restart to train again")
+    return rec
+
+
+RUN_FILES = ("checkpoint.pt", "checkpoint.pt.tmp", "metrics.jsonl", "metrics.jsonl.tmp", "config.yaml",
+             "done.json", "done.json.tmp", "keypoints.json")
 
 
 def clear_run(rdir: Path) -> None:
@@ -85,17 +115,25 @@ def clear_run(rdir: Path) -> None:
         (rdir / name).unlink(missing_ok=True)
 
 
-def check_run_matches(rdir: Path, tc, data: Path) -> None:
+def check_run_matches(rdir: Path, tc, data: Path, pvnet_ckpt: Path | None = None) -> None:
     """Refuse a finished run whose settings or data differ from ``tc`` and ``data`` (the keys that change the
-    model: everything but :data:`innovcnn.train.RUN_NEUTRAL_KEYS`), naming the keys and the way out."""
-    from .checkpoints import config_differences, data_digest
+    model: everything but :data:`innovcnn.train.RUN_NEUTRAL_KEYS`), or, with ``pvnet_ckpt``, that was trained
+    on another PVNet than that checkpoint holds now (an Innovation run), naming the keys and the way out."""
+    from .checkpoints import config_differences, data_digest, file_digest
+    cfg_file = rdir / "config.yaml"
     try:
-        rec = yaml.safe_load((rdir / "config.yaml").read_text()) or {}
-    except (OSError, yaml.YAMLError):
-        rec = {}
-    diff = config_differences(rec.get("train") or {}, to_dict(tc))
+        rec = yaml.safe_load(cfg_file.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise TrainError(f"{cfg_file}: unreadable ({type(exc).__name__}); pass --restart to train again") from None
+    if not isinstance(rec, dict) or not isinstance(rec.get("train"), dict):
+        raise TrainError(f"{cfg_file}: not a run's settings (no 'train' mapping); pass --restart to train again")
+    diff = config_differences(rec["train"], to_dict(tc))
     if rec.get("data_digest") not in (None, data_digest(data)):
         diff.append("the data (dataset.yaml changed)")
+    if pvnet_ckpt is not None:
+        now = file_digest(pvnet_ckpt) if Path(pvnet_ckpt).is_file() else None
+        if rec.get("pvnet_sha1") is None or rec.get("pvnet_sha1") != now:
+            diff.append(f"the PVNet it starts from ({pvnet_ckpt} is another checkpoint now)")
     if diff:
         raise TrainError(f"{rdir}: trained with other settings ({', '.join(diff)}); pass --restart to train "
                          f"again, or --out for another runs folder")
@@ -122,7 +160,9 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
         if not data.is_dir():
             raise TrainError(f"{where}: evaluate.data.root {data}: dataset folder not found")
     report_dir = Path(report_dir) if report_dir else runs / "report"
-    results = []
+    for folder, what in ((report_dir, "the report folder"), (bop_results, "--bop-results")):
+        _output_folder(folder, what)           # before the work, not after it
+    results, made_from = [], {}
     ids = object_ids(cfg, ev.objects)
 
     def ckpt(override, kind, oid):
@@ -146,8 +186,11 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
                 raise TrainError(f"{ip}: Innovation CNN checkpoint not found")
             log.warning("object %d: no Innovation CNN checkpoint (%s); evaluating PVNet alone", oid, ip)
             ip = None
-        results.append(evaluate_object(data, oid, pp, ev, innov_ckpt=ip, device=device,
-                                       overlay_dir=report_dir / "overlays", progress=progress))
+        res = evaluate_object(data, oid, pp, ev, innov_ckpt=ip, device=device,
+                              overlay_dir=report_dir / "overlays", progress=progress)
+        made_from[str(oid)] = {"pvnet": {"path": str(pp), "sha1": file_digest(pp)},   # what the figures are of
+                               **({"innov": {"path": str(ip), "sha1": file_digest(ip)}} if ip is not None else {})}
+        results.append(res)
     from .budget import read_unit, with_units
     unit = read_unit(runs)
     for r in results:                          # the training budget beside every figure, in units where known
@@ -159,7 +202,8 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
               "instances": {str(r["obj_id"]): r["images"] for r in results}}
     settings = {"evaluate": to_dict(ev), "pvnet_train": to_dict(pv), "innov_train": to_dict(inn),
                 "data": str(data), "train_data": str(train_data), "scored": scored,
-                "seconds": round(time.perf_counter() - t0, 1), "budget_unit": unit, **(extra_settings or {})}
+                "seconds": round(time.perf_counter() - t0, 1), "budget_unit": unit, "checkpoints": made_from,
+                **(extra_settings or {})}
     rep = write_report(results, report_dir, settings, names)
     if bop_results is not None:
         from .bop_results import result_name, rows_from_evaluation, write_bop19_csv
@@ -170,6 +214,19 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
                     method, bop_dataset or Path(data).name, ev.split), rows_from_evaluation(results, model))))
         rep["bop_results"] = files
     return rep
+
+
+def _output_folder(folder: str | Path | None, what: str) -> None:
+    """Create an output folder of evaluation now, or raise one line naming it (a file in its place, no
+    permission), so that a bad path fails before the work rather than after it."""
+    if folder is None:
+        return
+    try:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise TrainError(f"{what} {folder}: cannot be a folder ({exc.strerror or exc})") from None
+    if not Path(folder).is_dir():
+        raise TrainError(f"{what} {folder}: not a folder")
 
 
 def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<pipeline>",
@@ -186,6 +243,9 @@ def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<p
     if not cfg.ablation:
         raise ConfigError(f"{where}: no 'ablation' section (variant name -> overrides of 'innov')")
     _, inn, ev = load_sections(cfg, where)
+    if "pipeline" in cfg.ablation:
+        raise ConfigError(f"{where}: 'ablation.pipeline': the name is the baseline row (the 'innov' section as "
+                          f"it is); give the variant another name")
     variants = {"pipeline": {}, **cfg.ablation}
     table = {}
     for name, over in variants.items():         # every variant checked before any is trained
@@ -209,8 +269,8 @@ def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<p
                        "add_s": sum(adds) / len(adds)}
     out = runs / "report"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "ablation.json").write_text(json.dumps(table, indent=1))
-    (out / "ablation.md").write_text("# Ablation (mean ADD(-S) %, final models)\n\n" + ablation_markdown(table))
+    atomic_write_text(out / "ablation.json", json.dumps(table, indent=1))
+    atomic_write_text(out / "ablation.md", "# Ablation (mean ADD(-S) %, final models)\n\n" + ablation_markdown(table))
     return table
 
 

@@ -244,7 +244,8 @@ def training_sources(data_root: str | Path, obj_id: int, tc, run_folder: Path, f
                                      augment=aug, seed=tc.seed + i, with_vertex=False, zoom=tc.zoom,
                                      keypoints=kpts, image_ids=ids))
         except (DatasetError, InnovcnnError) as exc:
-            raise DatasetError(f"train_sources[{i}] ({r}, {s.split}): {exc}") from None
+            listed = f", image list {lst}" if lst is not None else ""
+            raise DatasetError(f"train_sources[{i}] ({r}, {s.split}{listed}): {exc}") from None
     names = [f"{r}/{s.split}" for s, r in zip(srcs, roots)]
     ds = MixedDataset(parts, [s.weight for s in srcs], names)
     if write:

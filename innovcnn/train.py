@@ -15,6 +15,7 @@ the predicted innovation, detached (``update: predicted``) or with the true grad
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -27,6 +28,7 @@ import yaml
 from tqdm import tqdm
 
 from datagen.config import to_dict
+from datagen.files import atomic_write_text
 
 from .budget import budget_record, resolve_threads
 from .checkpoints import (
@@ -34,10 +36,12 @@ from .checkpoints import (
     build_model,
     config_differences,
     data_digest,
+    file_digest,
     load_checkpoint,
     model_from_checkpoint,
     resolve_device,
     run_dir,
+    run_lock,
     save_checkpoint,
 )
 from .config import EvaluateConfig, InnovTrainConfig, learning_rate
@@ -234,9 +238,10 @@ def _new_net(kind: str, K: int, tc) -> torch.nn.Module:
     return net
 
 
-def _restore(ckpt_path: Path, kind: str, obj_id: int, K: int, tc, net, optimizer) -> dict:
+def _restore(ckpt_path: Path, kind: str, obj_id: int, K: int, tc, net, optimizer, pvnet_sha1: str | None) -> dict:
     """Load an interrupted run's weights and optimiser into ``net`` and ``optimizer``; refuse other settings,
-    another object or keypoints, or a checkpoint that does not fit. Returns the checkpoint."""
+    another object or keypoints, another frozen PVNet (``pvnet_sha1``, the digest of its checkpoint, for
+    Innovation runs), or a checkpoint that does not fit. Returns the checkpoint."""
     try:
         obj = load_checkpoint(ckpt_path, kind)
     except TrainError as exc:
@@ -245,6 +250,9 @@ def _restore(ckpt_path: Path, kind: str, obj_id: int, K: int, tc, net, optimizer
     diff = config_differences(m.get("train_config") or {}, to_dict(tc))
     if diff:
         raise TrainError(f"{ckpt_path}: cannot resume with other settings ({', '.join(diff)}); pass "
+                         f"--restart to train from scratch")
+    if m.get("pvnet_sha1") != pvnet_sha1:
+        raise TrainError(f"{ckpt_path}: was trained on another PVNet (its checkpoint has changed since); pass "
                          f"--restart to train from scratch")
     if int(m["num_keypoints"]) != K or int(m["obj_id"]) != obj_id:
         raise TrainError(f"{ckpt_path}: checkpoint is for object {m['obj_id']} with {m['num_keypoints']} "
@@ -294,10 +302,44 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
     threads_before = torch.get_num_threads()
     torch.set_num_threads(resolve_threads(tc.num_threads, workers))
     try:
-        return _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor, rdir, ckpt_path,
-                      workers, pipeline_dict, resume, pvnet_ckpt, progress, fps)
+        with run_lock(rdir) if rank == 0 else contextlib.nullcontext():
+            return _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor, rdir, ckpt_path,
+                          workers, pipeline_dict, resume, pvnet_ckpt, progress, fps)
     finally:
         torch.set_num_threads(threads_before)
+
+
+def truncate_metrics(path: Path, step: int) -> None:
+    """Keep the records of ``metrics.jsonl`` up to ``step`` (the checkpoint a run resumes from; 0 for a fresh
+    start): an interrupted run's later lines, and a line cut by a kill, are written again by the resumed
+    run. Rewritten atomically; nothing is done when nothing is dropped."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    keep = []
+    for line in lines:
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            break
+        if not line.endswith("\n") or int(rec.get("step", 0)) > step:
+            break
+        keep.append(line)
+    if len(keep) != len(lines):
+        atomic_write_text(path, "".join(keep))
+
+
+def _refuse_non_finite(loss: float, step: int, rdir: Path, scaler=None, net=None) -> None:
+    """Stop a run whose loss (or, with ``net``, a weight) is NaN or infinite, before it writes a checkpoint:
+    the last finite checkpoint stays and no ``done.json`` is written. With an AMP grad scaler a non-finite
+    loss is a step the scaler skips, so only the weights are checked."""
+    bad = scaler is None and not math.isfinite(loss)
+    if not bad and net is not None:
+        bad = not all(bool(torch.isfinite(p).all()) for p in net.parameters())
+    if bad:
+        kept = "the last checkpoint is kept" if (rdir / "checkpoint.pt").exists() else "no checkpoint written"
+        raise TrainError(f"{rdir}: training diverged at step {step} (loss {loss}: not finite); stopped, {kept}; "
+                         f"check the training data or lower lr, then --resume or --restart")
 
 
 class _Clock:
@@ -339,13 +381,16 @@ def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor,
     meta_base = {"kind": kind, "obj_id": int(obj_id), "num_keypoints": int(K), "train_config": to_dict(tc),
                  "pipeline": pipeline_dict or {}, "data_root": str(data_root),
                  "kpts_3d": np.asarray(ds.kpts_3d, np.float64).tolist()}
+    pvnet, pvnet_sha1 = None, None
+    if kind == "innov" and tc.init == "pvnet":
+        pvnet = _frozen_pvnet(pvnet_ckpt, K, prec, dev)
+        pvnet_sha1 = meta_base["pvnet_sha1"] = file_digest(pvnet_ckpt)    # what this run is trained on
     obj = None
     if resume and ckpt_path.exists():
-        obj = _restore(ckpt_path, kind, obj_id, K, tc, net, optimizer)
+        obj = _restore(ckpt_path, kind, obj_id, K, tc, net, optimizer, pvnet_sha1)
         m = obj["meta"]
         epoch0, step, batch0 = int(m["epoch"]), int(m["step"]), int(m["batch_in_epoch"])
         log.info("resuming %s object %d at epoch %d, step %d", kind, obj_id, epoch0, step)
-    pvnet = _frozen_pvnet(pvnet_ckpt, K, prec, dev) if kind == "innov" and tc.init == "pvnet" else None
     model = net
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
@@ -364,8 +409,11 @@ def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor,
         (rdir / "config.yaml").write_text(yaml.safe_dump({"kind": kind, "obj_id": obj_id, "train": to_dict(tc),
                                                           "data": str(data_root),
                                                           "data_digest": data_digest(data_root),
+                                                          **({"pvnet_sha1": pvnet_sha1} if pvnet_sha1 else {}),
                                                           **({"sources": sources_note} if sources_note else {})},
                                                          sort_keys=True))
+    if rank == 0:                      # lines past the checkpoint (an interrupted run's) are written again
+        truncate_metrics(rdir / "metrics.jsonl", step)
     metrics = open(rdir / "metrics.jsonl", "a") if rank == 0 else None
     t_start = time.perf_counter()
     clock = _Clock()                   # validation time is left out of the training time
@@ -435,6 +483,7 @@ def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor,
                 run_n += 1
                 if metrics is not None and (step - n_steps) // tc.log_every != step // tc.log_every:
                     rec = {k: (v.tolist() if v.ndim else float(v)) for k, v in rec_t.items()}
+                    _refuse_non_finite(rec["loss"], step, rdir, scaler)
                     metrics.write(json.dumps({"epoch": epoch, "step": step, "lr": lr, **rec,
                                               "time_s": round(time.perf_counter() - t_start, 2),
                                               "train_s": round(prior_s + time.perf_counter() - t_start
@@ -455,6 +504,7 @@ def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor,
                     _barrier(world)
                 if last:
                     stopped = True
+                    _refuse_non_finite(float(run_loss), step, rdir, scaler, net)
                     if rank == 0:
                         save_checkpoint(ckpt_path, model, optimizer, {**meta_base, "epoch": epoch, "step": step,
                                                                       "batch_in_epoch": bi + 1,
@@ -474,6 +524,7 @@ def _train(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, lr_factor,
                 metrics.flush()
             if validating:
                 _barrier(world)
+            _refuse_non_finite(float(run_loss), step, rdir, scaler, net)
             if rank == 0:
                 save_checkpoint(ckpt_path, model, optimizer, {**meta_base, "epoch": epoch + 1, "step": step,
                                                               "batch_in_epoch": 0, "budget": budget(step)}, scaler)
