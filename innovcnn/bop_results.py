@@ -9,6 +9,7 @@ contain ``_`` and DATASET not ``-`` (the toolkit splits the name on them).
 from __future__ import annotations
 
 import csv
+import io
 import re
 from pathlib import Path
 
@@ -16,7 +17,8 @@ import numpy as np
 
 from .errors import InnovcnnError
 
-__all__ = ["BopResultsError", "result_name", "write_bop19_csv", "read_bop19_csv", "rows_from_evaluation"]
+__all__ = ["BopResultsError", "result_name", "format_bop19_csv", "write_bop19_csv", "read_bop19_csv",
+           "rows_from_evaluation"]
 
 HEADER = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
 
@@ -33,25 +35,28 @@ def result_name(method: str, dataset: str, split: str) -> str:
     return f"{method}_{dataset}-{split}.csv"
 
 
+def format_bop19_csv(rows: list[dict]) -> str:
+    """The CSV text of estimates {scene_id, im_id, obj_id, score, R (3, 3), t (3,) mm, time s}; estimates whose
+    R is None (no pose) are left out, as the toolkit expects."""
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(HEADER)
+    for r in rows:
+        if r.get("R") is None:
+            continue
+        R = np.asarray(r["R"], np.float64).reshape(9)
+        t = np.asarray(r["t"], np.float64).reshape(3)
+        w.writerow([int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"]), f"{float(r.get('score', 1.0)):.6f}",
+                    " ".join(repr(float(v)) for v in R), " ".join(repr(float(v)) for v in t),
+                    f"{float(r.get('time', -1.0)):.6f}"])
+    return buf.getvalue()
+
+
 def write_bop19_csv(path: str | Path, rows: list[dict]) -> Path:
-    """Write estimates {scene_id, im_id, obj_id, score, R (3, 3), t (3,) mm, time s} (atomically); estimates
-    whose R is None (no pose) are left out, as the toolkit expects."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(HEADER)
-        for r in rows:
-            if r.get("R") is None:
-                continue
-            R = np.asarray(r["R"], np.float64).reshape(9)
-            t = np.asarray(r["t"], np.float64).reshape(3)
-            w.writerow([int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"]), f"{float(r.get('score', 1.0)):.6f}",
-                        " ".join(repr(float(v)) for v in R), " ".join(repr(float(v)) for v in t),
-                        f"{float(r.get('time', -1.0)):.6f}"])
-    tmp.replace(path)
-    return path
+    """Write :func:`format_bop19_csv` of ``rows`` to ``path`` atomically: a failed write (a full disk) keeps the
+    previous file and raises :class:`BopResultsError` naming ``path``."""
+    from .report import write_file
+    return write_file(path, format_bop19_csv(rows), error=BopResultsError)
 
 
 def read_bop19_csv(path: str | Path) -> list[dict]:

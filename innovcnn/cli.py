@@ -73,21 +73,30 @@ def cmd_run(args) -> int:
 
 
 def cmd_predict(args) -> int:
-    import cv2
-
-    from .bop_results import write_bop19_csv
     from .config import load_sections
     from .evaluate import EvaluationError
     from .pipeline import object_ids, runs_root
-    from .predict import IMAGE_SUFFIXES, Predictor, draw_prediction, parse_K
+    from .predict import Predictor, parse_K, predict_images
     cfg = _load(args)
     _, _, ev = load_sections(cfg, args.pipeline)
     try:
         K = parse_K(args.K)
     except ValueError as exc:
         raise EvaluationError(str(exc)) from None
+    images = _image_files(args.images)
+    ids = object_ids(cfg, args.objects or ev.objects)
+    pred = Predictor(cfg.output, runs_root(cfg, args.runs), ids, ev, refine=not args.no_refine, device=args.device)
+    done = predict_images(pred, images, K, args.out, strict=args.strict)
+    print(json.dumps({**done, "objects": ids, "out": str(args.out)}))
+    return 0
+
+
+def _image_files(items: list[str]) -> list[Path]:
+    """The images named on the command line: files as given, folders' image files (by suffix) sorted by name."""
+    from .evaluate import EvaluationError
+    from .predict import IMAGE_SUFFIXES
     images = []
-    for item in args.images:
+    for item in items:
         p = Path(item)
         if p.is_dir():
             images += sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
@@ -96,30 +105,8 @@ def cmd_predict(args) -> int:
         else:
             raise EvaluationError(f"{p}: no such image or folder")
     if not images:
-        raise EvaluationError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {' '.join(args.images)}")
-    ids = object_ids(cfg, args.objects or ev.objects)
-    pred = Predictor(cfg.output, runs_root(cfg, args.runs), ids, ev, refine=not args.no_refine, device=args.device)
-    out = Path(args.out)
-    (out / "overlays").mkdir(parents=True, exist_ok=True)
-    rows = []
-    with open(out / "predictions.jsonl", "w") as fh:
-        for im_id, path in enumerate(images):
-            image, est = pred.predict_file(path, K)
-            seconds = sum(e["seconds"] for e in est)
-            for e in est:
-                rec = {"image": str(path), "im_id": im_id, "obj_id": e["obj_id"],
-                       "R": None if e["R"] is None else e["R"].tolist(),
-                       "t": None if e["t"] is None else e["t"].tolist(), "score": e["score"],
-                       "inliers": e["inliers"], "seconds": round(e["seconds"], 4), "refined": e["refined"],
-                       "reason": e["reason"]}
-                fh.write(json.dumps(rec) + "\n")
-                rows.append({"scene_id": 0, "im_id": im_id, "obj_id": e["obj_id"], "score": e["score"],
-                             "R": e["R"], "t": e["t"], "time": seconds})
-            cv2.imwrite(str(out / "overlays" / f"{im_id:06d}_{path.stem}.png"),
-                        draw_prediction(image, K, est, pred.objects))
-    write_bop19_csv(out / "predictions_bop19.csv", rows)
-    print(json.dumps({"images": len(images), "objects": ids, "out": str(out)}))
-    return 0
+        raise EvaluationError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {' '.join(items)}")
+    return images
 
 
 def cmd_ablate(args) -> int:
@@ -182,7 +169,10 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--K", required=True, help="fx,fy,cx,cy or a JSON file (3x3, BOP camera.json or cam_K)")
     pr.add_argument("--objects", type=int, nargs="+", default=None)
     pr.add_argument("--no-refine", action="store_true", help="PVNet's pose only (no Innovation CNN)")
-    pr.add_argument("--out", required=True, help="folder for predictions.jsonl, predictions_bop19.csv, overlays/")
+    pr.add_argument("--out", required=True, help="folder for predictions.jsonl, predictions_bop19.csv, overlays/ "
+                    "(replacing an earlier predict run's files there)")
+    pr.add_argument("--strict", action="store_true",
+                    help="stop at the first bad (empty, undecodable) image instead of skipping it with a warning")
     pr.add_argument("--data", default=None, help="the dataset the models were trained on (default: output)")
     pr.add_argument("--runs", default=None)
     pr.add_argument("--device", choices=["cpu", "cuda"], default=None)

@@ -5,6 +5,7 @@ of the ground truth in green and of the estimate in blue, and the ablation table
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 from pathlib import Path
@@ -12,14 +13,42 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from datagen.files import atomic_write_bytes
 from datagen.geometry import project_points
 from datagen.inspection import box_corners, draw_box
 
 from .budget import format_budget
+from .errors import InnovcnnError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["summarize", "add_auc", "error_statistics", "write_report", "write_overlays", "markdown_tables", "ablation_markdown", "plot_curves"]
+__all__ = ["summarize", "add_auc", "error_statistics", "write_report", "write_overlays", "markdown_tables",
+           "ablation_markdown", "plot_curves", "OutputError", "write_file", "encode_png"]
+
+
+class OutputError(InnovcnnError):
+    """An output file (report, curves, overlay, predictions) cannot be written; one line naming the file."""
+
+
+def write_file(path: str | Path, data: bytes | str, error: type = OutputError,
+               name: str | Path | None = None) -> Path:
+    """Write ``data`` (str as UTF-8) to ``path`` atomically (:func:`datagen.files.atomic_write_bytes`): a failure
+    (a full disk, a read-only folder) leaves the previous file as it was, or none, and no temporary file, and
+    raises ``error`` naming ``name`` (default ``path``), the file the user knows."""
+    path = Path(path)
+    try:
+        atomic_write_bytes(path, data.encode("utf-8") if isinstance(data, str) else data)
+    except OSError as exc:                 # the helper has removed its temporary file
+        raise error(f"{name or path}: cannot be written ({exc.strerror or exc})") from None
+    return path
+
+
+def encode_png(img: np.ndarray, path: str | Path) -> bytes:
+    """The PNG bytes of a BGR image (``path``: the file it is for, named if encoding fails)."""
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise OutputError(f"{path}: the image cannot be encoded as PNG")
+    return buf.tobytes()
 
 GREEN, BLUE = (0, 200, 0), (255, 80, 0)   # BGR
 
@@ -182,22 +211,27 @@ def plot_curves(summaries: list, path: Path, names: dict | None = None) -> bool:
 
 
 def finish_figure(fig, axes, path: Path, dpi: int = 120) -> None:
-    """Grid and legend on each of ``axes``, then ``fig`` saved to ``path`` (folders made) and closed."""
+    """Grid and legend on each of ``axes``, then ``fig`` closed and saved to ``path`` (folders made) atomically
+    (:func:`write_file`: a failed write keeps the previous file)."""
     import matplotlib.pyplot as plt
     for a in axes:
         a.grid(alpha=0.3)
         a.legend()
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, dpi=dpi, format=Path(path).suffix.lstrip(".") or "png")
+    finally:
+        plt.close(fig)
+    write_file(path, buf.getvalue())
 
 
 def write_overlays(overlays: list, obj, out_dir: Path, obj_id: int) -> list:
     """One PNG per sample: the test image at its full resolution, one panel per recorded iteration, with the
     ground truth's 3D box in green, the estimate's in blue, the true keypoints as green dots and the voted
-    ones as blue crosses. ``overlays``: dicts {"image" (H, W, 3) uint8 RGB, "K" (3, 3) source camera,
-    "gt" (R, t), "steps" [(t, pose dict)], "kpts" [(t, (K, 2) voted keypoints, source px)], "kpts_gt"}."""
+    ones as blue crosses, each written atomically (:func:`write_file`). ``overlays``: dicts {"image" (H, W, 3)
+    uint8 RGB, "K" (3, 3) source camera, "gt" (R, t), "steps" [(t, pose dict)], "kpts" [(t, (K, 2) voted
+    keypoints, source px)], "kpts_gt"}."""
     out_dir.mkdir(parents=True, exist_ok=True)
     corners = box_corners(obj.info)
     paths = []
@@ -222,8 +256,7 @@ def write_overlays(overlays: list, obj, out_dir: Path, obj_id: int) -> list:
                         cv2.LINE_AA)
             panels.append(img)
         p = out_dir / f"obj_{obj_id:06d}_{i:03d}.png"
-        cv2.imwrite(str(p), np.concatenate(panels, axis=1))
-        paths.append(p)
+        paths.append(write_file(p, encode_png(np.concatenate(panels, axis=1), p)))
     return paths
 
 
@@ -240,14 +273,15 @@ def _plain(o):
 
 
 def write_report(results: list, out_dir: str | Path, settings: dict, names: dict | None = None) -> dict:
-    """results.json (summaries, settings, per-image rows), report.md (tables, settings) and curves.png."""
+    """results.json (summaries, settings, per-image rows), report.md (tables, settings) and curves.png, each
+    written atomically: a failed write (a full disk) keeps the previous file and raises :class:`OutputError`."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     summaries = [summarize(r) for r in results]
     per_image = {str(r["obj_id"]): {k: [{kk: vv for kk, vv in row.items()} for row in (r.get(k) or [])]
                                     for k in ("pvnet", "innov")} for r in results}
-    (out_dir / "results.json").write_text(json.dumps(_plain({"settings": settings, "objects": summaries,
-                                                             "per_image": per_image}), indent=1))
+    write_file(out_dir / "results.json", json.dumps(_plain({"settings": settings, "objects": summaries,
+                                                            "per_image": per_image}), indent=1))
     md = ["# Evaluation report", ""]
     sc = settings.get("scored")
     if sc:
@@ -262,5 +296,5 @@ def write_report(results: list, out_dir: str | Path, settings: dict, names: dict
     if plot_curves(summaries, out_dir / "curves.png", names):
         md += ["![ADD(-S) and SD against rho](curves.png)", ""]
     md += ["## Settings", "", "```", json.dumps(_plain(settings), indent=1), "```", ""]
-    (out_dir / "report.md").write_text("\n".join(md))
+    write_file(out_dir / "report.md", "\n".join(md))
     return {"summaries": summaries, "report": str(out_dir / "report.md")}

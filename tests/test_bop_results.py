@@ -79,3 +79,16 @@ def test_evaluate_writes_bop_results(tmp_path, capsys):
         b = back[(r["scene_id"], r["im_id"])]
         assert np.allclose(b["R"], r["R"], atol=0, rtol=0) and np.allclose(b["t"], r["t"], atol=0, rtol=0)
         assert b["time"] > 0
+
+
+def test_a_full_disk_keeps_the_previous_csv(tmp_path, monkeypatch):
+    """The CSV is written whole or not at all; the failure is one BopResultsError naming the file."""
+    from disk_full import disk_full
+    row = {"scene_id": 0, "im_id": 0, "obj_id": 1, "score": 1.0, "R": np.eye(3), "t": [1.0, 2.0, 3.0], "time": 0.5}
+    p = write_bop19_csv(tmp_path / "m_d-test.csv", [row])
+    before = p.read_bytes()
+    state = disk_full(monkeypatch, tmp_path, "m_d-test.csv*")
+    with pytest.raises(BopResultsError) as err:
+        write_bop19_csv(p, [row, {**row, "im_id": 1}])
+    assert state["failed"] and str(p) in str(err.value) and "No space left on device" in str(err.value)
+    assert p.read_bytes() == before and sorted(f.name for f in tmp_path.iterdir()) == ["m_d-test.csv"]
