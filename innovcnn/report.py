@@ -257,6 +257,10 @@ def write_overlays(overlays: list, obj, out_dir: Path, obj_id: int) -> list:
             panels.append(img)
         p = out_dir / f"obj_{obj_id:06d}_{i:03d}.png"
         paths.append(write_file(p, encode_png(np.concatenate(panels, axis=1), p)))
+    written = {q.name for q in paths}        # an earlier evaluation's further overlays of this object go
+    for q in out_dir.glob(f"obj_{obj_id:06d}_[0-9][0-9][0-9].png"):
+        if q.name not in written:
+            q.unlink()
     return paths
 
 

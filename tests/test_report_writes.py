@@ -64,3 +64,20 @@ def test_report_is_written_whole(tmp_path, earlier_report):
     assert json.loads((tmp_path / "results.json").read_text())["settings"] == {"run": "later"}
     assert (tmp_path / "report.md").read_text().startswith("# Evaluation report")
     assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_an_earlier_evaluations_further_overlays_are_removed(tmp_path):
+    from bop_fixture import LINEMOD_K, write_tiny_bop
+
+    from innovcnn.evaluate import load_object_model
+    data = write_tiny_bop(tmp_path / "d", n_images=1, split="test", seed=2)
+    obj = load_object_model(data, 1)
+    pose = {"R": np.eye(3), "t": np.array([0.0, 0.0, 700.0])}
+    ov = {"image": np.zeros((48, 64, 3), np.uint8), "K": LINEMOD_K / [[10], [10], [1]], "gt": (np.eye(3), pose["t"]),
+          "steps": [(0, pose)], "kpts": [(0, np.zeros((9, 2)))], "kpts_gt": np.zeros((9, 2))}
+    out = tmp_path / "ov"
+    write_overlays([ov, ov, ov], obj, out, 1)
+    write_overlays([ov], obj, out, 2)
+    (out / "mine.png").write_bytes(b"x")
+    write_overlays([ov], obj, out, 1)                      # fewer this time: 001 and 002 are the earlier run's
+    assert sorted(p.name for p in out.iterdir()) == ["mine.png", "obj_000001_000.png", "obj_000002_000.png"]
