@@ -58,7 +58,10 @@ def run_cli(prog: str, fn, args, extra_errors: tuple = ()) -> int:
 def cmd_keypoints(args) -> int:
     from . import keypoints, mesh
     m = mesh.load_mesh(args.mesh, units=args.units, texture=None)
-    kp = keypoints.keypoints_json(m.vertices, args.num_fps, not args.no_center)
+    try:
+        kp = keypoints.keypoints_json(m.vertices, args.num_fps, not args.no_center, source=args.mesh)
+    except keypoints.KeypointError as exc:
+        raise exc.with_hint("lower --num-fps or use a mesh with more vertices") from None
     if args.out:
         from .bop import write_json_atomic
         write_json_atomic(args.out, kp)
@@ -146,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     k = sub.add_parser("keypoints", help="FPS keypoints of a mesh (mm)")
     k.add_argument("mesh")
-    k.add_argument("--num-fps", type=int, default=8)
+    k.add_argument("--num-fps", type=_count, default=8, help="FPS keypoints to pick (default 8)")
     k.add_argument("--no-center", action="store_true", help="do not append the bounding-box centre")
     k.add_argument("--units", choices=["mm", "m"], default=None, help="mesh units (default: guessed, with a warning)")
     k.add_argument("--json", action="store_true", help="print JSON")

@@ -21,7 +21,7 @@ from .config import PipelineConfig, flatten, output_neutral, resolve_path, to_di
 
 log = logging.getLogger(__name__)
 
-__all__ = ["GenContext", "get_context", "config_digest", "load_objects"]
+__all__ = ["GenContext", "get_context", "config_digest", "load_objects", "mesh_keypoints"]
 
 _CONTEXTS: dict[str, GenContext] = {}
 
@@ -38,6 +38,16 @@ def load_objects(cfg: PipelineConfig) -> dict[int, meshmod.Mesh]:
     return {o.id: meshmod.load_mesh(resolve_path(cfg, o.mesh), units=o.units,
                                     texture=str(resolve_path(cfg, o.texture)) if o.texture else None)
             for o in cfg.objects}
+
+
+def mesh_keypoints(cfg: PipelineConfig, mesh: meshmod.Mesh) -> np.ndarray:
+    """The 3D keypoints of one object (``keypoints`` section); a mesh with too few vertices for them is a
+    KeypointError naming the mesh file, its vertices, the keypoints asked and the key to lower."""
+    try:
+        return kpmod.object_keypoints(mesh.vertices, cfg.keypoints.num_fps, cfg.keypoints.include_center,
+                                      source=str(mesh.path))
+    except kpmod.KeypointError as exc:
+        raise exc.with_hint("lower 'keypoints.num_fps' or use a mesh with more vertices") from None
 
 
 def _hull_points(vertices: np.ndarray) -> np.ndarray:
@@ -127,8 +137,7 @@ def build_context(cfg: PipelineConfig) -> GenContext:
     K = np.asarray(cfg.camera.K, np.float64)
     W, H = cfg.camera.width, cfg.camera.height
     meshes = load_objects(cfg)
-    kp = {oid: kpmod.object_keypoints(m.vertices, cfg.keypoints.num_fps, cfg.keypoints.include_center)
-          for oid, m in meshes.items()}
+    kp = {oid: mesh_keypoints(cfg, m) for oid, m in meshes.items()}
     samplers = {oid: posemod.pose_sampler_from_config(cfg.poses, cfg.base_dir, K, W, H, m.vertices, oid)
                 for oid, m in meshes.items()}
     train_bg, test_bg = background_sources(cfg)

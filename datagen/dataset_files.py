@@ -1,13 +1,13 @@
 """The dataset-level files and the output folder: ``dataset.yaml`` (the resolved config, the input digests,
 the package versions), ``camera.json``, ``keypoints.json``, ``models/``; preparing the folder for a new run,
 a resume (the same config less its run-only keys, and the same input digests) or an overwrite (only a
-datagen dataset, only what datagen writes).
+datagen dataset, only the files a datagen dataset has, by name at every depth: :mod:`datagen.layout`).
 """
 
 from __future__ import annotations
 
 import logging
-import shutil
+import re
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +18,21 @@ from .config import OUTPUT_NEUTRAL_KEYS, PipelineConfig, flatten, output_neutral
 from .context import load_objects
 from .files import atomic_write_text
 from .inputs import input_differences, input_digests
+from .layout import (
+    MODELS,
+    SPLIT,
+    Folder,
+    linked_folder_error,
+    linked_folders,
+    refuse_linked_folder,
+    remove_datagen_entries,
+)
 from .model_files import models_info_entry, write_bop_ply
 from .runlock import RUN_FILE, GenerationError
 from .shards import SPLIT_CODES
 
-__all__ = ["RUN_ONLY_KEYS", "DATASET_ENTRIES", "config_differences", "resolved_config", "read_dataset_yaml",
-           "prepare_output", "write_dataset_files"]
+__all__ = ["RUN_ONLY_KEYS", "DATASET_ENTRIES", "DATASET", "config_differences", "resolved_config",
+           "read_dataset_yaml", "prepare_output", "refuse_linked_folders", "write_dataset_files"]
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +42,9 @@ _OWN_TMP = ("dataset.yaml.tmp", "camera.json.tmp", "keypoints.json.tmp", RUN_FIL
 # what a datagen run (and `datagen inspect`) writes at a dataset's root: all that --overwrite deletes
 DATASET_ENTRIES = ("camera.json", "keypoints.json", "models", *SPLIT_CODES, "inspect.png", "inspect.png.tmp",
                    RUN_FILE, *_OWN_TMP, "dataset.yaml")
+_FOLDERS = {"models": MODELS, **{split: SPLIT for split in SPLIT_CODES}}
+#: the whole layout of a dataset folder, down to its image files (:mod:`datagen.layout`)
+DATASET = Folder.of({re.escape(name): _FOLDERS.get(name) for name in DATASET_ENTRIES})
 
 
 def _versions() -> dict:
@@ -90,18 +102,25 @@ def _is_datagen_dataset(out: Path) -> bool:
 
 
 def _clear_dataset(out: Path) -> None:
-    """Delete what datagen writes at ``out`` (DATASET_ENTRIES; ``dataset.yaml`` last, so that a clear cut
-    short by a kill can be done again); other entries are kept and named in a warning."""
-    kept = sorted(p.name for p in out.iterdir() if p.name not in DATASET_ENTRIES)
-    for name in DATASET_ENTRIES:
-        p = out / name
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        elif p.exists() or p.is_symlink():
-            p.unlink()
+    """Delete the files a datagen dataset has at ``out``, at every depth, by name (:data:`DATASET`; links
+    removed, never followed; ``dataset.yaml`` last, so that a clear cut short by a kill can be done again);
+    every other entry is kept, with the folders that hold it, and named in a warning."""
+    kept = remove_datagen_entries(out, DATASET, skip=("dataset.yaml",))
+    meta = out / "dataset.yaml"
+    if meta.is_symlink() or meta.is_file():
+        meta.unlink()
     if kept:
         log.warning("%s: --overwrite kept %d entr%s datagen did not write: %s", out, len(kept),
                     "y" if len(kept) == 1 else "ies", ", ".join(kept[:10]) + (" ..." if len(kept) > 10 else ""))
+
+
+def refuse_linked_folders(out: Path) -> None:
+    """GenerationError naming the first folder of the dataset at ``out`` (``models/``, a split, a scene or
+    one of its image folders) that is a symbolic link: a run writes into these folders, and through a link it
+    would write outside the dataset. Checked before a run writes anything; one listing per scene."""
+    links = linked_folders(out, DATASET)
+    if links:
+        raise linked_folder_error(links[0], len(links) - 1)
 
 
 def _make_folder(out: Path) -> None:
@@ -183,11 +202,13 @@ def write_dataset_files(cfg: PipelineConfig, out: Path, inputs: dict | None = No
     atomic_write_text(out / "dataset.yaml", yaml.safe_dump(meta, sort_keys=True))
     meshes = load_objects(cfg)
     info, kps = {}, {}
+    refuse_linked_folder(out / "models")
     for o in cfg.objects:
         m = meshes[o.id]
         write_bop_ply(m, out / "models" / f"obj_{o.id:06d}.ply")
         info[o.id] = models_info_entry(m, o.symmetries_discrete, o.symmetries_continuous)
-        kps[o.id] = kpmod.keypoints_json(m.vertices, cfg.keypoints.num_fps, cfg.keypoints.include_center)
+        kps[o.id] = kpmod.keypoints_json(m.vertices, cfg.keypoints.num_fps, cfg.keypoints.include_center,
+                                         source=str(m.path))
     bop.write_json_atomic(out / "models" / "models_info.json", info)
     bop.write_json_atomic(out / "keypoints.json", kps)
     K = np.asarray(cfg.camera.K, np.float64)

@@ -20,9 +20,9 @@ def atomic_write_bytes(path: str | Path, data: bytes, unique: bool = False) -> N
     path.parent.mkdir(parents=True, exist_ok=True)
     if not unique:
         tmp = path.with_name(path.name + ".tmp")
-        if os.path.islink(tmp):            # a link left at the temporary name: never write through it
+        if os.path.lexists(tmp):           # a stale temporary file, or a link there: never write through it
             os.unlink(tmp)
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)     # the umask applies, as to open()
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)      # the umask applies, as to open()
     else:
         fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:

@@ -34,9 +34,18 @@ empty and end as their format ends); a scene with damaged images is reopened: th
 are rebuilt from its JSON files, it goes back to its temporary name, and the shards holding the damaged
 images are made again (the same bytes: an image depends on its seed alone).
 
-Overwrite: only a folder holding a ``dataset.yaml`` written by datagen is cleared, and only of what datagen
-writes (the dataset files, the split folders, ``inspect.png``); anything else is kept and named in a warning.
-A non-empty folder without it is refused. ``--overwrite`` with ``--resume`` is an error.
+Overwrite: only a folder holding a ``dataset.yaml`` written by datagen is cleared, and only of the files a
+datagen dataset has, by name at every depth (:mod:`datagen.layout`: the dataset files, ``models/obj_*.ply``,
+the scenes' images, masks, depth and JSON files, their temporary names, ``inspect.png``); anything else is
+kept, with the folders holding it, and named in a warning; a symbolic link at one of datagen's names is
+removed, never followed. A scene folder left holding only the user's files is made again around them. A
+non-empty folder without it is refused. ``--overwrite`` with ``--resume`` is an error.
+
+Links: no write follows a symbolic link. A file of the dataset that is a link (or a hard link) is replaced by
+a new regular file when the run writes it (the file it pointed to is left as it was); a folder a run writes
+into (``models/``, a split, a scene, its image folders) that is a link is refused, naming it, before anything
+is written: writing into it would write outside the dataset, and replacing it would drop what it holds from
+the dataset.
 
 Disk: after every shard the space still needed is estimated from the bytes written so far (+5 %) and checked
 against the free space; a full disk (ENOSPC, or an image OpenCV failed to write) stops the run with a
@@ -69,6 +78,7 @@ from .dataset_files import (
     config_differences,
     prepare_output,
     read_dataset_yaml,
+    refuse_linked_folders,
     write_dataset_files,
 )
 from .inputs import input_digests
@@ -94,7 +104,7 @@ from .shards import (
     sweep_markers,
     tmp_scene_dir,
 )
-from .validation import check_fuse_config
+from .validation import check_fuse_config, check_plan_size
 
 log = logging.getLogger(__name__)
 
@@ -162,6 +172,9 @@ class _Progress:
                  "renderers": len(w["renderers"])} for pid, w in sorted(self.workers.items())]
 
 
+_LARGE_PLAN = 50_000       # shards: a plan this large takes a second or more to check, so it is announced
+
+
 class _Job:
     """One generate() call on a claimed folder: the shard plan, what is left, scene finalisation."""
 
@@ -169,6 +182,8 @@ class _Job:
                  inputs: dict | None = None):
         self.cfg, self.root, self.objects, self.run_id, self.inputs = cfg, root, objects, run_id, inputs
         self.shards = plan_shards(cfg, objects)
+        if len(self.shards) > _LARGE_PLAN:
+            log.info("%s: %d shards planned; checking which are done", root, len(self.shards))
         self.by_scene: dict[tuple[str, int], list[Shard]] = {}
         for sh in self.shards:
             self.by_scene.setdefault(scene_key(sh), []).append(sh)
@@ -264,10 +279,12 @@ def _unfinished_render_objects(root: Path, cfg: PipelineConfig) -> list[int]:
 
 
 def _preflight(cfg: PipelineConfig, ctx) -> None:
-    """Settings that cannot work, caught in the parent before anything is written: the fusion settings, a
+    """Settings that cannot work, caught in the parent before anything is written: a shard plan too large to
+    hold (:func:`datagen.validation.check_plan_size`, for a config built in code), the fusion settings, a
     missing fusion source, and a pose sampler that finds no acceptable pose (e.g. a mesh 1000 times too large
     for its ``units``)."""
     from .poses import PoseSamplingError
+    check_plan_size(cfg)
     if cfg.train_fuse.count:
         check_fuse_config(cfg.train_fuse)
         if cfg.train_fuse.source != "train_render" and not resolve_path(cfg, cfg.train_fuse.source).is_dir():
@@ -319,6 +336,7 @@ def generate(cfg: PipelineConfig, out: str | Path | None = None, objects: list[i
         if root.is_dir():
             refuse_if_in_use(root)
         prepare_output(cfg, root, resume, overwrite, inputs)
+        refuse_linked_folders(root)          # never write through a link: refused before anything is written
         run_id = claim_run(root)
     except OSError as exc:
         if created:                          # the folder this call made: leave nothing behind

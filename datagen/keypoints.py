@@ -11,7 +11,18 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["farthest_point_sampling", "object_keypoints", "keypoints_json", "bbox_center"]
+from .config import DatagenError
+
+__all__ = ["KeypointError", "farthest_point_sampling", "object_keypoints", "keypoints_json", "bbox_center"]
+
+
+class KeypointError(DatagenError, ValueError):
+    """The points have too few distinct members for the keypoints asked; with ``source`` (the mesh file) the
+    message names it, the number of vertices and the number of keypoints."""
+
+    def with_hint(self, hint: str) -> KeypointError:
+        """This error with ``hint`` (the way out, e.g. the setting to lower) appended to its one line."""
+        return KeypointError(f"{self}; {hint}")
 
 
 def _check_points(points) -> np.ndarray:
@@ -39,12 +50,23 @@ def _sq_dist(pts: np.ndarray, q: np.ndarray) -> np.ndarray:
     return dx * dx + dy * dy + dz * dz
 
 
-def farthest_point_sampling(points, num: int) -> np.ndarray:
+def _too_few_points(num: int, picked: int, n_points: int, source: str | None) -> KeypointError:
+    """The error of an FPS that found only ``picked`` of the ``num`` points asked among ``n_points``; one line
+    naming ``source`` (a mesh file) and the numbers when given."""
+    if source is None:
+        return KeypointError(f"cannot pick {num} farthest points: only {picked} of the {n_points} points are "
+                             "distinct from each other and from the bounding-box centre")
+    return KeypointError(f"{source}: {n_points} vertices, too few for {num} FPS keypoints (only {picked} are "
+                         "distinct from each other and from the bounding-box centre)")
+
+
+def farthest_point_sampling(points, num: int, source: str | None = None) -> np.ndarray:
     """Deterministic FPS initialised with the bounding-box centre.
 
     Args:
         points: (N, 3) float, e.g. mesh vertices in mm.
         num: number of points to pick, >= 0.
+        source: what the points are (a mesh file), named by the error.
     Returns:
         (num, 3) float64, the picked points in the order picked (the centre is not among them).
     Raises:
@@ -63,34 +85,36 @@ def farthest_point_sampling(points, num: int) -> np.ndarray:
     for i in range(num):
         j = int(np.argmax(d))  # first maximum: lowest index on ties
         if d[j] <= 0.0:
-            raise ValueError(f"cannot pick {num} farthest points: only {i} of the {len(pts)} points are distinct "
-                             "from each other and from the bounding-box centre")
+            raise _too_few_points(num, i, len(pts), source)
         out[i] = pts[j]
         np.minimum(d, _sq_dist(pts, pts[j]), out=d)
     return out
 
 
-def object_keypoints(points, num_fps: int = 8, include_center: bool = True) -> np.ndarray:
+def object_keypoints(points, num_fps: int = 8, include_center: bool = True,
+                     source: str | None = None) -> np.ndarray:
     """The object's 3D keypoints: ``num_fps`` FPS points, then the bounding-box centre when ``include_center``.
 
     Args:
         points: (N, 3) float, mesh vertices (mm, model frame).
+        source: the mesh file, named by the error of a mesh with too few vertices.
     Returns:
         (K, 3) float64 with K = num_fps + include_center.
     """
-    fps = farthest_point_sampling(points, num_fps)
+    fps = farthest_point_sampling(points, num_fps, source)
     if not include_center:
         return fps
     return np.concatenate([fps, bbox_center(points)[None, :]], axis=0)
 
 
-def keypoints_json(points, num_fps: int = 8, include_center: bool = True) -> dict:
-    """The ``keypoints.json`` entry of one object (and the output of ``datagen keypoints --json``).
+def keypoints_json(points, num_fps: int = 8, include_center: bool = True, source: str | None = None) -> dict:
+    """The ``keypoints.json`` entry of one object (and the output of ``datagen keypoints --json``); ``source``:
+    the mesh file, named by the error of a mesh with too few vertices.
 
     Returns:
         {"fps": [[x, y, z], ...] (num_fps rows), "center": [x, y, z] or None, "units": "mm"}
     """
-    fps = farthest_point_sampling(points, num_fps)
+    fps = farthest_point_sampling(points, num_fps, source)
     center = bbox_center(points) if include_center else None
     return {"fps": [[float(v) for v in row] for row in fps],
             "center": None if center is None else [float(v) for v in center],

@@ -28,6 +28,7 @@ from . import bop
 from .config import PipelineConfig
 from .context import get_context
 from .integrity import NO_DEPTH_SPLITS, check_scene
+from .layout import SCENE, has_datagen_files, remove_datagen_entries, remove_temporary_files
 from .runlock import GenerationError, check_owner
 from .writer import make_scene_dirs, write_frame, write_scene_json
 
@@ -111,8 +112,13 @@ def plan_shards(cfg: PipelineConfig, objects: list[int] | None = None) -> list[S
 _OWNER_CHECK_S = 0.25     # a shard re-reads the run file at most this often (and before its done marker)
 
 
+def done_marker_name(first: int) -> str:
+    """The file name of the done marker of the shard whose first image is ``first``."""
+    return f".done_{first:06d}.json"
+
+
 def done_marker(tmp_scene: Path, first: int) -> Path:
-    return tmp_scene / f".done_{first:06d}.json"
+    return tmp_scene / done_marker_name(first)
 
 
 def tmp_scene_dir(root: Path, split: str, scene_id: int) -> Path:
@@ -195,9 +201,7 @@ def finalize_scene(root: Path, split: str, scene_id: int, shards: list[Shard]) -
     entries = {}
     for sh in shards:
         entries.update(bop.load_json(done_marker(tmp, sh.first), keys_to_int=True))
-    for p in tmp.rglob("*.tmp"):               # an atomic write cut short by a kill
-        if p.is_file():
-            p.unlink()
+    remove_temporary_files(tmp, SCENE)         # atomic writes cut short by a kill (the user's files stay)
     try:
         write_scene_json(tmp, dict(sorted(entries.items())))
     except OSError as exc:
@@ -247,6 +251,9 @@ def reopen_damaged_scenes(root: Path, by_scene: dict) -> dict[str, list[str]]:
         final = final_dir(root, key)
         if not final.is_dir():
             continue
+        if not has_datagen_files(final, SCENE):
+            _reopen_user_folder(root, key)
+            continue
         chk = check_scene(final, depth=key[0] not in NO_DEPTH_SPLITS, root=Path(root))
         if chk.ok:
             continue
@@ -265,8 +272,7 @@ def reopen_damaged_scenes(root: Path, by_scene: dict) -> dict[str, list[str]]:
             else:
                 redo += sh.count
         tmp = tmp_scene_dir(root, *key)
-        if tmp.exists():                    # a stray temporary copy (an orphaned worker's): the scene wins
-            shutil.rmtree(tmp)
+        _drop_stray_tmp(tmp)                # a stray temporary copy (an orphaned worker's): the scene wins
         os.replace(final, tmp)
         log.warning("%s: %d damaged or missing file(s) (%s%s); making its %d image(s) in the affected shards "
                     "again", final, len(problems), problems[0], ", ..." if len(problems) > 1 else "", redo)
@@ -274,13 +280,48 @@ def reopen_damaged_scenes(root: Path, by_scene: dict) -> dict[str, list[str]]:
     return reopened
 
 
+def _done_markers(tmp_scene: Path) -> set[str]:
+    """The names of the done markers in a temporary scene folder (empty when there is none)."""
+    try:
+        with os.scandir(tmp_scene) as entries:
+            return {e.name for e in entries if e.name.startswith(".done_") and e.is_file()}
+    except (FileNotFoundError, NotADirectoryError):
+        return set()
+
+
+def _drop_stray_tmp(tmp: Path) -> None:
+    """Remove a stray temporary scene folder that a finished scene (or a folder of the user's) replaces; files
+    in it that datagen did not write are never deleted: GenerationError naming them."""
+    if not tmp.is_dir():
+        return
+    kept = remove_datagen_entries(tmp, SCENE)
+    if kept:
+        raise GenerationError(f"{tmp}: a temporary scene folder holding {len(kept)} entr"
+                              f"{'y' if len(kept) == 1 else 'ies'} datagen did not write ({', '.join(kept[:3])}"
+                              f"{', ...' if len(kept) > 3 else ''}); move them out of it and run again")
+    tmp.rmdir()
+
+
+def _reopen_user_folder(root: Path, key: tuple[str, int]) -> None:
+    """A scene folder holding only files of the user's (``--overwrite`` keeps them, with their folder) goes
+    to the scene's temporary name, so that the scene is made in it and its files stay where they were."""
+    final, tmp = final_dir(root, key), tmp_scene_dir(root, *key)
+    _drop_stray_tmp(tmp)
+    os.replace(final, tmp)
+    log.info("%s: holds no file of datagen's, only other files: the scene is made in it, around them", final)
+
+
 def pending_shards(root: Path, shards: list[Shard]) -> list[Shard]:
-    """Shards not yet done: their scene is not finished and their marker is absent."""
+    """Shards not yet done: their scene is not finished and their marker is absent. The disk is read once a
+    scene (not once a shard), so a large plan is checked in seconds."""
     todo = []
+    scenes: dict[tuple[str, int], set[str] | None] = {}     # None: the scene is finished
     for sh in shards:
-        if final_dir(root, scene_key(sh)).is_dir():
-            continue
-        if done_marker(tmp_scene_dir(root, sh.split, sh.scene_id), sh.first).is_file():
+        key = scene_key(sh)
+        if key not in scenes:
+            scenes[key] = None if final_dir(root, key).is_dir() else _done_markers(tmp_scene_dir(root, *key))
+        markers = scenes[key]
+        if markers is None or done_marker_name(sh.first) in markers:
             continue
         todo.append(sh)
     return todo

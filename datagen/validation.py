@@ -21,11 +21,15 @@ from .config import (
     scene_count,
 )
 
-__all__ = ["BLEND_MODES", "check_fuse_config", "validate"]
+__all__ = ["BLEND_MODES", "MAX_SHARDS", "check_fuse_config", "check_plan_size", "plan_size", "validate"]
 
 
 #: the blending modes of fused images (:mod:`datagen.blend`)
 BLEND_MODES = ("none", "gaussian", "box", "motion", "poisson")
+
+#: the most shards one run plans: the plan is a list held in memory (about 200 bytes a shard) and checked
+#: against the disk shard by shard, so a million shards take some 200 MB and a few seconds before the first image
+MAX_SHARDS = 1_000_000
 
 
 def check_fuse_config(cfg: FuseConfig, where: str = "<config>") -> None:
@@ -103,6 +107,7 @@ def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
     _check_poses(cfg.poses, where)
     _check_render(cfg.render, where)
     _check_scene_numbering(cfg, where)
+    check_plan_size(cfg, where)
     if cfg.train_fuse.count > 0 and cfg.train_fuse.source == "train_render" and cfg.train_render.count == 0:
         raise ConfigError(f"{where}: 'train_fuse.count' is {cfg.train_fuse.count} but 'train_render.count' is 0: "
                           f"fused images are cut out of the rendered split (train_fuse.source: train_render); "
@@ -176,3 +181,30 @@ def _check_scene_numbering(cfg: PipelineConfig, where: str) -> None:
             raise ConfigError(f"{where}: '{key}.count' {getattr(cfg, key).count} in scenes of "
                               f"'generate.scene_size' {g.scene_size} gives {n} scenes, more than 6-digit scene "
                               f"ids allow; raise generate.scene_size")
+
+
+def plan_size(cfg: PipelineConfig) -> dict[str, int]:
+    """{count key: shards it gives} of a run of ``cfg`` (every object's rendered split), without planning it:
+    scenes hold whole shards (``scene_size`` is a multiple of ``shard_size``), so a split of n images has
+    ceil(n / shard_size) shards."""
+    size = cfg.generate.shard_size
+    shards = {key: -(-getattr(cfg, key.split(".")[0]).count // size)
+              for key in ("train_render.count", "train_fuse.count", "test.count", "val.count")}
+    shards["train_render.count"] *= len(cfg.objects)
+    return shards
+
+
+def check_plan_size(cfg: PipelineConfig, where: str = "<config>") -> None:
+    """ConfigError naming the count that gives the most shards when a run of ``cfg`` would plan more than
+    :data:`MAX_SHARDS` (checked at load time and again by ``generate`` before anything is written)."""
+    shards = plan_size(cfg)
+    total = sum(shards.values())
+    if total <= MAX_SHARDS:
+        return
+    key = max(shards, key=shards.get)
+    count = getattr(cfg, key.split(".")[0]).count
+    per_object = f" x {len(cfg.objects)} objects" if key == "train_render.count" and len(cfg.objects) > 1 else ""
+    raise ConfigError(f"{where}: '{key}' {count}{per_object} gives {shards[key]} shards of 'generate.shard_size' "
+                      f"{cfg.generate.shard_size} ({total} shards in all), but a run plans at most {MAX_SHARDS} "
+                      f"shards (the plan is held in memory); lower the count, or raise generate.shard_size "
+                      f"(and generate.scene_size, a multiple of it)")

@@ -6,6 +6,9 @@ returns the JSON entries; :func:`write_scene_json` writes a scene's (or shard's)
 
 from __future__ import annotations
 
+import logging
+import os
+import stat
 from pathlib import Path
 
 import cv2
@@ -14,16 +17,34 @@ import numpy as np
 from . import bop
 from .frame import Frame, Instance
 from .geometry import mask_bbox
+from .layout import IMAGE_FOLDERS, refuse_linked_folder
 from .png import encode_png
 
 __all__ = ["write_frame", "write_scene_json", "gt_info_entry", "make_scene_dirs", "SCENE_JSON"]
 
 SCENE_JSON = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_kpts.json")
 
+log = logging.getLogger(__name__)
+
+
+def _unlink_old(path: Path) -> None:
+    """Remove whatever is at ``path`` (a file of an earlier run, a symbolic or a hard link), so that the write
+    that follows makes a new file: datagen never writes through a link into a file outside the dataset."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if stat.S_ISLNK(st.st_mode):
+        log.warning("%s: a symbolic link; replaced by a regular file (datagen never writes through links)", path)
+    if not stat.S_ISDIR(st.st_mode):        # a folder in the way fails the write, naming it
+        os.unlink(path)
+
 
 def _write_file(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path``; an error of the write itself (a full disk) names the file."""
+    """Write ``data`` to ``path`` as a new file (:func:`_unlink_old`); an error of the write itself (a full
+    disk) names the file."""
     try:
+        _unlink_old(path)
         path.write_bytes(data)
     except OSError as exc:
         if exc.filename is None:
@@ -77,9 +98,13 @@ def write_frame(scene: Path, im_id: int, frame: Frame, jpeg_quality: int = 95) -
 
 def make_scene_dirs(scene: Path, depth: bool = True) -> None:
     """The image folders of a scene: rgb/, depth/ (unless ``depth`` is False: fused images have none), mask/,
-    mask_visib/."""
-    for sub in ("rgb", "depth", "mask", "mask_visib") if depth else ("rgb", "mask", "mask_visib"):
-        (Path(scene) / sub).mkdir(parents=True, exist_ok=True)
+    mask_visib/. GenerationError when the scene, its split folder or one of these is a symbolic link."""
+    scene = Path(scene)
+    for folder in (scene.parent, scene):
+        refuse_linked_folder(folder)
+    for sub in IMAGE_FOLDERS if depth else tuple(f for f in IMAGE_FOLDERS if f != "depth"):
+        refuse_linked_folder(scene / sub)
+        (scene / sub).mkdir(parents=True, exist_ok=True)
 
 
 def write_scene_json(scene: Path, entries: dict[int, dict]) -> None:
@@ -88,4 +113,5 @@ def write_scene_json(scene: Path, entries: dict[int, dict]) -> None:
     parts = {"scene_gt.json": "gt", "scene_camera.json": "camera", "scene_gt_info.json": "info",
              "scene_kpts.json": "kpts"}
     for name, key in parts.items():
+        _unlink_old(scene / name)
         (scene / name).write_text(bop.dump_json({i: e[key] for i, e in entries.items()}))

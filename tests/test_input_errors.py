@@ -2,6 +2,7 @@
 written (issue 13, items 5, 6, 8 and 10)."""
 import errno
 import logging
+import os
 import shutil
 from pathlib import Path
 
@@ -146,8 +147,16 @@ def test_read_only_output_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, 
             return real(self, *a, **kw)
         return write
 
+    real_open = os.open
+
+    def os_open(path, flags, *a, **kw):       # atomic writes (datagen.files) open their temporary file here
+        if flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT) and os.fsdecode(path).startswith(str(out)):
+            raise OSError(errno.EROFS, "Read-only file system", os.fsdecode(path))
+        return real_open(path, flags, *a, **kw)
+
     monkeypatch.setattr(Path, "write_text", read_only(Path.write_text))
     monkeypatch.setattr(Path, "write_bytes", read_only(Path.write_bytes))
+    monkeypatch.setattr(os, "open", os_open)
     one_line(run("generate", pipeline(tmp_path), "--out", out), f"cannot write {out}", "Read-only file system")
     assert not out.exists()
 
@@ -158,7 +167,7 @@ def test_every_datagen_error_derives_from_one_base_that_the_cli_catches(capsys):
     from datagen.config import DatagenError
     names = {"backgrounds": "BackgroundError", "bop": "BopError", "cluster": "ClusterError",
              "compose": "ComposeError", "config": "ConfigError", "export": "ExportError",
-             "generate": "GenerationError", "inspection": "InspectError", "mesh": "MeshError",
+             "generate": "GenerationError", "inspection": "InspectError", "keypoints": "KeypointError", "mesh": "MeshError",
              "poses": "PoseSamplingError", "render": "RendererError"}
     for mod, name in names.items():
         cls = getattr(importlib.import_module(f"datagen.{mod}"), name)
