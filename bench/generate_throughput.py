@@ -35,14 +35,14 @@ def bare_chunk(cfg, obj_id: int, n: int, seed: int, threads: int) -> int:
     import cv2
     import numpy as np
 
-    from datagen import render
     from datagen.context import get_context
+    from datagen.lighting import sample_lighting
     ctx = get_context(cfg)
     rend = ctx.renderer
     rng = np.random.default_rng(seed)
     for _ in range(n):
         R, t = ctx.samplers[obj_id].sample(rng)
-        out = rend.render([(obj_id, R, t)], ctx.K, lighting=render.sample_lighting(rng, cfg.render.lighting, t))
+        out = rend.render([(obj_id, R, t)], ctx.K, lighting=sample_lighting(rng, cfg.render.lighting, t))
         cv2.imencode(".jpg", out.color, [cv2.IMWRITE_JPEG_QUALITY, cfg.generate.jpeg_quality])
     return n
 

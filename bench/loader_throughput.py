@@ -7,7 +7,7 @@ and targets (mask, 18-channel vector field), through torch's DataLoader.
 Prints the figures for num_workers=0 (one process) and num_workers=W (default 2): wall-clock samples/s,
 and samples per CPU-second of the loading processes (meaningful on a shared machine), and a per-stage CPU
 breakdown in the main process. The target is >= 250 samples/s per core. Then the trainer's own loader
-(``innovcnn.train._Loader``: batches collated in persistent workers, uint8 masks, no vector field, which the
+(``innovcnn.loader.BatchLoader``: batches collated in persistent workers, uint8 masks, no vector field, which the
 trainer computes on its device) against torch's default collation of full samples (with the field): samples/s
 in all and per worker, per worker CPU-second, and the bytes a batch carries from the workers to the trainer.
 """
@@ -31,9 +31,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from datagen.targets import vector_field  # noqa: E402
 from innovcnn.augment import AugmentConfig, augment  # noqa: E402
-from innovcnn.data import PoseDataset, batch_vector_field, read_image, read_mask, worker_init_fn  # noqa: E402
+from innovcnn.data import PoseDataset, read_image, read_mask, worker_init_fn  # noqa: E402
+from innovcnn.fields import (
+    vector_field,  # noqa: E402
+    vector_field_torch,  # noqa: E402
+)
 
 
 def _loader_rate(ds: PoseDataset, workers: int, batch: int, samples: int) -> tuple[float, float]:
@@ -108,17 +111,17 @@ def _proc_cpu(pids) -> float:
 def _trainer_loader_rate(ds: PoseDataset, workers: int, batch: int, samples: int) -> tuple[float, float, int]:
     """(wall-clock samples/s, samples per worker CPU-second, bytes a batch) of the trainer's loader over
     ``samples`` samples, after one warm-up epoch (workers started, page cache warm)."""
-    from innovcnn.loader import _epoch_batches, _Loader
+    from innovcnn.loader import BatchLoader, epoch_batches
     ds.with_vertex = False
-    loader = _Loader(ds, workers, pin=False)
+    loader = BatchLoader(ds, workers, pin=False)
     nb = max(1, samples // batch)
-    for _ in loader.epoch(0, _epoch_batches(len(ds), batch, 0, 0, 0, 1)):
+    for _ in loader.epoch(0, epoch_batches(len(ds), batch, 0, 0, 0, 1)):
         pass
     pids = [w.pid for w in loader.dl._iterator._workers]
     batches = []
     e = 1
     while len(batches) < nb:
-        batches += [(e, b) for b in _epoch_batches(len(ds), batch, 0, e, 0, 1)]
+        batches += [(e, b) for b in epoch_batches(len(ds), batch, 0, e, 0, 1)]
         e += 1
     n, nbytes = 0, 0
     cpu0, t0 = _proc_cpu(pids), time.perf_counter()
@@ -175,11 +178,11 @@ def main(argv=None) -> int:
             rl, cl = _loader_rate(ds, args.workers, args.batch, args.samples)
             t0 = time.process_time()
             for _ in range(20):
-                batch_vector_field(torch.zeros((args.batch,) + ds.out_hw, dtype=torch.int64).bernoulli_(0.2),
+                vector_field_torch(torch.zeros((args.batch,) + ds.out_hw, dtype=torch.int64).bernoulli_(0.2),
                                    torch.rand(args.batch, ds.num_keypoints, 2) * 100)
             tv = (time.process_time() - t0) / (20 * args.batch) * 1e3
             print(f"num_workers={args.workers}, with_vertex=False: {rl:7.1f} samples/s wall-clock total, "
-                  f"{cl:7.1f} per worker CPU-second (batch_vector_field on this CPU: {tv:.2f} ms a sample)")
+                  f"{cl:7.1f} per worker CPU-second (vector_field_torch on this CPU: {tv:.2f} ms a sample)")
             ds.with_vertex = True
             full = next(iter(DataLoader(ds, batch_size=args.batch, num_workers=0)))
             rt, ct, bt = _trainer_loader_rate(ds, args.workers, args.batch, args.samples)

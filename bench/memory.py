@@ -42,10 +42,11 @@ def rss_mb() -> float:
 def child(args) -> None:
     import numpy as np
 
-    from datagen import render, scenes
+    from datagen import scenes
     from datagen.config import load_pipeline
     from datagen.context import get_context
-    from datagen.generate import image_rng
+    from datagen.gl import RENDERERS
+    from datagen.shards import image_rng
     from datagen.writer import make_scene_dirs, write_frame
 
     cfg = load_pipeline(args.pipeline)
@@ -78,7 +79,7 @@ def child(args) -> None:
            "images_per_s": round((args.frames - w - 1) / max(t1 - t_warm, 1e-9), 2),
            "images_per_s_all": round(args.frames / (t1 - t0), 2),
            "rss_every_500_mb": [round(v, 1) for v in rss[::500]],
-           "gl": render.RENDERERS[rend.platform].name}
+           "gl": RENDERERS[rend.platform].name}
     print(json.dumps(out))
 
 

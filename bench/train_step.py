@@ -37,7 +37,8 @@ from innovcnn.losses import innovation_loss, pvnet_loss  # noqa: E402
 from innovcnn.nets.innovation import InnovationCNN  # noqa: E402
 from innovcnn.nets.pvnet import PVNet  # noqa: E402
 from innovcnn.precision import cpu_has_bf16, resolve_precision  # noqa: E402
-from innovcnn.train import backward_step, train  # noqa: E402
+from innovcnn.steps import backward_step  # noqa: E402
+from innovcnn.train import train  # noqa: E402
 
 SIZES = {"demo": ROOT / "pipelines" / "demo.yaml", "accuracy": ROOT / "pipelines" / "accuracy.yaml"}
 

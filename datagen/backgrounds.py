@@ -2,7 +2,7 @@
 
 Every source has ``width``, ``height`` and ``sample(rng) -> (H, W, 3) uint8 RGB``; the output depends only on
 ``rng`` (and the files), never on what the source produced before, so images do not change with the number of
-workers or the order of work (DESIGN.md, seeds).
+workers or the order of work (docs/design.md, Seeds and determinism).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .config import DatagenError
+from .errors import DatagenError
 
 __all__ = ["BackgroundError", "IMAGE_EXTENSIONS", "FolderBackgrounds", "ProceduralBackgrounds",
            "background_source", "image_size", "image_size_from_header"]

@@ -14,7 +14,7 @@ from .placement import Placement, warp_rgb
 from .poses import axis_angle_rotation
 from .validation import BLEND_MODES
 
-__all__ = ["BLEND_MODES", "POISSON_MARGIN", "poisson_blend", "paste"]
+__all__ = ["POISSON_MARGIN", "poisson_blend", "paste"]
 
 #: free pixels needed between a Poisson-blended mask and the image border
 POISSON_MARGIN = 3

@@ -1,6 +1,6 @@
 """BOP dataset format: writers and readers (plus our ``scene_kpts.json`` and ``keypoints.json``).
 
-Layout (DESIGN.md)::
+Layout (docs/design.md, Dataset layout (BOP))::
 
     DATASET/camera.json  models/obj_000001.ply  models/models_info.json  keypoints.json
     DATASET/<split>/<scene:06d>/rgb/<im:06d>.jpg  depth/<im:06d>.png
@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import DatagenError
+from .errors import DatagenError
 from .files import atomic_write_text
 
 __all__ = [
-    "BopError", "scene_dir", "rgb_path", "depth_path", "mask_path", "mask_visib_path", "dump_json",
+    "BopError", "SCENE_JSON", "scene_dir", "rgb_path", "depth_path", "mask_path", "mask_visib_path", "dump_json",
     "load_json", "write_json_atomic", "gt_entry", "camera_entry", "load_scene_gt", "load_scene_camera",
     "load_scene_gt_info", "load_scene_kpts", "load_models_info", "load_keypoints", "load_camera",
     "ImageRecord", "InstanceRecord", "list_scenes", "iter_scene", "iter_split", "load_split",
@@ -33,6 +33,12 @@ __all__ = [
 
 class BopError(DatagenError, ValueError):
     """A BOP folder or file is missing or malformed; the message names it."""
+
+
+#: a scene's JSON files, each with the key of its entry in an image's entries ({"gt": [...], "camera": {...},
+#: "info": [...], "kpts": [...]}, what :func:`datagen.writer.write_frame` returns and a shard's marker holds)
+SCENE_JSON = {"scene_gt.json": "gt", "scene_camera.json": "camera", "scene_gt_info.json": "info",
+              "scene_kpts.json": "kpts"}
 
 
 # ------------------------------------------------------------------------------------------------ paths
@@ -191,13 +197,19 @@ def load_models_info(path: str | Path) -> dict[int, dict]:
 
 
 def load_keypoints(path: str | Path) -> dict[int, np.ndarray]:
-    """``keypoints.json`` -> {obj_id: (K, 3) mm}: the FPS points then the centre (when stored)."""
+    """``keypoints.json`` -> {obj_id: (K, 3) mm}: the FPS points then the centre (when stored). The one
+    reader of the file: a missing file, a file that is not JSON or an entry that is not ``{"fps": [[x, y, z],
+    ...], "center": [x, y, z] or null}`` is a :class:`BopError` naming the file (and the object)."""
     data = load_json(path, keys_to_int=True)
     out = {}
     for oid, e in data.items():
-        pts = np.asarray(e["fps"], np.float64).reshape(-1, 3)
-        if e.get("center") is not None:
-            pts = np.concatenate([pts, np.asarray(e["center"], np.float64).reshape(1, 3)])
+        try:
+            pts = np.asarray(e["fps"], np.float64).reshape(-1, 3)
+            if e.get("center") is not None:
+                pts = np.concatenate([pts, np.asarray(e["center"], np.float64).reshape(1, 3)])
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            why = f"no key {exc}" if isinstance(exc, KeyError) else " ".join(str(exc).split())
+            raise BopError(f"{path}: the keypoints of object {oid} are malformed ({why})") from None
         out[oid] = pts
     return out
 

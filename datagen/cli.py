@@ -12,6 +12,8 @@ import logging
 import sys
 from pathlib import Path
 
+from .splits import SPLITS, TRAINING_SPLITS
+
 __all__ = ["main", "build_parser", "setup_logging", "run_cli"]
 
 log = logging.getLogger("datagen")
@@ -26,7 +28,7 @@ def setup_logging(verbose: int = 0) -> None:
 
 def _expected_errors() -> tuple:
     """datagen's error base class (every module's errors derive from it) and the operating system's."""
-    from .config import DatagenError
+    from .errors import DatagenError
     return (DatagenError, OSError)
 
 
@@ -83,9 +85,7 @@ def load_config_with_flags(args):
     cfg = load_pipeline(args.pipeline)
     out = getattr(args, "out", None)
     override(cfg, **{"output": str(Path(out).resolve()) if out else None, "seed": getattr(args, "seed", None),
-                     "train_render.count": getattr(args, "rendered", None),
-                     "train_fuse.count": getattr(args, "fused", None), "test.count": getattr(args, "test", None),
-                     "val.count": getattr(args, "val", None),
+                     **{s.count_key: getattr(args, s.short, None) for s in SPLITS.values()},
                      "generate.workers": getattr(args, "workers", None),
                      "generate.backend": getattr(args, "backend", None),
                      "generate.scheduler": getattr(args, "scheduler", None),
@@ -160,10 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("pipeline")
     g.add_argument("--out", default=None, help="output folder (default: the pipeline's 'output')")
     g.add_argument("--objects", type=int, nargs="+", default=None, help="object ids to generate")
-    g.add_argument("--rendered", type=_count, default=None, help="rendered images per object")
-    g.add_argument("--fused", type=_count, default=None, help="fused images (each object appears in each)")
-    g.add_argument("--test", type=_count, default=None, help="test images")
-    g.add_argument("--val", type=_count, default=None, help="val images (made like test, with their own seeds)")
+    for s in SPLITS.values():
+        g.add_argument(f"--{s.short}", type=_count, default=None, help=s.help)
     g.add_argument("--workers", type=int, default=None)
     g.add_argument("--backend", choices=["loky", "dask"], default=None)
     g.add_argument("--scheduler", default=None, help="dask scheduler address (default: a LocalCluster)")
@@ -195,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("dir")
     e.add_argument("--object", type=int, required=True)
     e.add_argument("--out", type=Path, required=True)
-    e.add_argument("--splits", nargs="+", default=["train_render", "train_fuse"])
+    e.add_argument("--splits", nargs="+", default=list(TRAINING_SPLITS))
     e.set_defaults(fn=cmd_export_pvnet)
     return p
 

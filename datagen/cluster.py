@@ -11,7 +11,7 @@ import logging
 import math
 import os
 
-from .config import DatagenError
+from .errors import DatagenError
 
 __all__ = ["dask_client", "ClusterError", "connect_timeout", "DEFAULT_TIMEOUT_S", "ENV_TIMEOUT"]
 

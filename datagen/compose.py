@@ -1,5 +1,5 @@
 """Cut-and-paste fusion: several objects cut out of source images and pasted onto a background, with
-exact poses (DESIGN.md, "Fusion is exact").
+exact poses (docs/design.md, Splits: "Fusion is exact").
 
 A cut-out is moved by rotating the camera about its centre, never by shifting or scaling it: for a camera
 rotation R (x_cam' = R x_cam) the object's image changes exactly by the homography H = K_out R K_src^-1
@@ -51,25 +51,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .blend import POISSON_MARGIN, paste, poisson_blend
+from .blend import paste
 from .config import FuseConfig
 from .frame import Frame, Instance
-from .fusion_source import (
-    ComposeError,
-    SourceInstance,
-    SourcePool,
-    get_pool,
-    source_split_dir,
-)
+from .fusion_source import ComposeError, SourceInstance, SourcePool, get_pool
 from .geometry import bbox_obj, project_points
 from .placement import Placement, paste_order, place_cutout, visible_fractions
-from .validation import BLEND_MODES, check_fuse_config
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ComposeError", "BLEND_MODES", "check_fuse_config", "SourceInstance", "SourcePool", "Placement",
-           "place_cutout", "poisson_blend", "FusedImage", "fuse", "fused_frame", "get_pool", "source_split_dir",
-           "MAX_TRIES", "POISSON_MARGIN"]
+__all__ = ["FusedImage", "fuse", "fused_frame", "MAX_TRIES"]
 
 #: placements drawn for one instance (truncation and visibility redraws together) before it is dropped
 MAX_TRIES = 20

@@ -20,8 +20,10 @@ from typing import Any, Literal, Union
 
 import yaml
 
+from .errors import DatagenError
+
 __all__ = [
-    "DatagenError", "ConfigError", "from_dict", "to_dict", "load_pipeline", "override", "PipelineConfig", "ObjectConfig",
+    "ConfigError", "from_dict", "to_dict", "load_pipeline", "override", "PipelineConfig", "ObjectConfig",
     "CameraConfig", "KeypointConfig", "RenderConfig", "LightingConfig", "MaterialConfig", "PoseConfig",
     "BackgroundConfig", "SplitConfig", "FuseConfig", "GenerateConfig", "LINEMOD_K",
 ]
@@ -29,20 +31,12 @@ __all__ = [
 LINEMOD_K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]
 
 
-class DatagenError(Exception):
-    """Base class of every error datagen reports to its user: bad input or a run that cannot go on. The
-    message is one line naming the file, key or value and the way out; the CLI prints it and exits 2."""
-
-
 class ConfigError(DatagenError, ValueError):
     """A configuration value is missing, unknown or of the wrong type. The message names key and file."""
 
 
-#: largest image side the renderer draws (datagen.render)
+#: largest image side the renderer draws: checked at load (datagen.validation), datagen.render relies on it
 MAX_IMAGE_SIDE = 16384
-#: scene folders have 6-digit names (BOP); per-object splits number object o's scenes o * 1000 + n
-MAX_SCENE_ID = 999_999
-SCENES_PER_OBJECT = 1000
 
 
 # ----------------------------------------------------------------------------------------------- sections
@@ -179,6 +173,12 @@ class FuseConfig:
     hue_deg: float = 8.0
     noise_std: float = 4.0
     instances_per_image: list = field(default_factory=lambda: [0, 0])  # [min, max]; 0: all objects once
+
+    @property
+    def reads_dataset(self) -> bool:
+        """Whether the cut-outs come from the rendered split of the dataset being made (``source:
+        train_render``, the default) rather than from a BOP split folder."""
+        return self.source == "train_render"
 
 
 @dataclass
@@ -394,8 +394,10 @@ def output_neutral(key: str) -> bool:
     return any(key == r or key.startswith(r + ".") for r in OUTPUT_NEUTRAL_KEYS)
 
 
-def scene_count(n_images: int, scene_size: int) -> int:
-    return -(-int(n_images) // int(scene_size))
+def content_settings(settings: dict) -> dict:
+    """The settings of a resolved config (:func:`to_dict`) that decide the dataset's content, as {dotted key:
+    leaf value}: all but the output-neutral keys. What the context cache keys on and resume compares."""
+    return {k: v for k, v in flatten(settings).items() if not output_neutral(k)}
 
 
 def resolve_path(cfg: PipelineConfig, p: str | None) -> Path | None:

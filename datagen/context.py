@@ -17,7 +17,7 @@ from . import backgrounds as bgmod
 from . import keypoints as kpmod
 from . import mesh as meshmod
 from . import poses as posemod
-from .config import PipelineConfig, flatten, output_neutral, resolve_path, to_dict
+from .config import PipelineConfig, content_settings, resolve_path, to_dict
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +28,7 @@ _CONTEXTS: dict[str, GenContext] = {}
 
 def config_digest(cfg: PipelineConfig) -> str:
     """Digest of everything that determines the generated content (not workers or backend)."""
-    d = {k: v for k, v in flatten(to_dict(cfg)).items() if not output_neutral(k)}
+    d = content_settings(to_dict(cfg))
     d["base_dir"] = cfg.base_dir
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -91,7 +91,7 @@ def val_background_source(cfg: PipelineConfig, test_bg):
     tenth of ``backgrounds.source``, or ``backgrounds.test_source``) are shared with the test split;
     procedural backgrounds get their own pool seed (seed, 2), so val shares no pool image with training
     (seed, 0) or test (seed, 1). Each val image's own seed differs from every test image's by the split
-    code anyway (datagen.generate.SPLIT_CODES)."""
+    code anyway (datagen.splits)."""
     if not isinstance(test_bg, bgmod.ProceduralBackgrounds):
         return test_bg
     b = cfg.backgrounds

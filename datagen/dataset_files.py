@@ -1,6 +1,6 @@
 """The dataset-level files and the output folder: ``dataset.yaml`` (the resolved config, the input digests,
 the package versions), ``camera.json``, ``keypoints.json``, ``models/``; preparing the folder for a new run,
-a resume (the same config less its run-only keys, and the same input digests) or an overwrite (only a
+a resume (the same config less its output-neutral keys, and the same input digests) or an overwrite (only a
 datagen dataset, only the files a datagen dataset has, by name at every depth: :mod:`datagen.layout`).
 """
 
@@ -14,7 +14,7 @@ import numpy as np
 import yaml
 
 from . import bop
-from .config import OUTPUT_NEUTRAL_KEYS, PipelineConfig, flatten, output_neutral, to_dict
+from .config import PipelineConfig, content_settings, to_dict
 from .context import load_objects
 from .files import atomic_write_text
 from .inputs import input_differences, input_digests
@@ -29,20 +29,19 @@ from .layout import (
 )
 from .model_files import models_info_entry, write_bop_ply
 from .runlock import RUN_FILE, GenerationError
-from .shards import SPLIT_CODES
+from .splits import SPLITS
 
-__all__ = ["RUN_ONLY_KEYS", "DATASET_ENTRIES", "DATASET", "config_differences", "resolved_config",
+__all__ = ["DATASET_ENTRIES", "DATASET", "config_differences", "resolved_config",
            "read_dataset_yaml", "prepare_output", "refuse_linked_folders", "write_dataset_files"]
 
 log = logging.getLogger(__name__)
 
-RUN_ONLY_KEYS = OUTPUT_NEUTRAL_KEYS          # the config layer's list, under the name resume reports use
 # temporary names of the dataset-level files (atomic writes cut short by a kill)
 _OWN_TMP = ("dataset.yaml.tmp", "camera.json.tmp", "keypoints.json.tmp", RUN_FILE + ".tmp")
 # what a datagen run (and `datagen inspect`) writes at a dataset's root: all that --overwrite deletes
-DATASET_ENTRIES = ("camera.json", "keypoints.json", "models", *SPLIT_CODES, "inspect.png", "inspect.png.tmp",
+DATASET_ENTRIES = ("camera.json", "keypoints.json", "models", *SPLITS, "inspect.png", "inspect.png.tmp",
                    RUN_FILE, *_OWN_TMP, "dataset.yaml")
-_FOLDERS = {"models": MODELS, **{split: SPLIT for split in SPLIT_CODES}}
+_FOLDERS = {"models": MODELS, **{split: SPLIT for split in SPLITS}}
 #: the whole layout of a dataset folder, down to its image files (:mod:`datagen.layout`)
 DATASET = Folder.of({re.escape(name): _FOLDERS.get(name) for name in DATASET_ENTRIES})
 
@@ -59,9 +58,10 @@ def _versions() -> dict:
 
 
 def config_differences(old: dict, new: dict) -> list[str]:
-    """Dotted keys whose values differ between two resolved configs (run-only keys ignored)."""
-    a, b = flatten(old), flatten(new)
-    return [k for k in sorted(set(a) | set(b)) if not output_neutral(k) and a.get(k) != b.get(k)]
+    """Dotted keys whose values differ between two resolved configs (output-neutral keys ignored:
+    :func:`datagen.config.content_settings`)."""
+    a, b = content_settings(old), content_settings(new)
+    return [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
 
 
 def resolved_config(cfg: PipelineConfig) -> dict:
@@ -142,9 +142,9 @@ def _make_folder(out: Path) -> None:
 def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool,
                    inputs: dict | None = None) -> None:
     """Check the output folder: empty, or ``overwrite`` (a datagen dataset: cleared of what datagen wrote),
-    or ``resume`` with the same config and inputs (a dataset made before the val split existed resumes with
-    any ``val`` section: its val split is made; one made before input digests were stored resumes with a
-    warning). ``inputs``: :func:`datagen.inputs.input_digests` of ``cfg`` (computed when None)."""
+    or ``resume`` with the same config and inputs (a dataset made before a split existed, such as the val
+    split, resumes with any section of that split: the split is made; one made before input digests were stored
+    resumes with a warning). ``inputs``: :func:`datagen.inputs.input_digests` of ``cfg`` (computed when None)."""
     out = Path(out)
     if resume and overwrite:
         raise GenerationError("--resume and --overwrite exclude each other: --resume continues the dataset in "
@@ -163,8 +163,9 @@ def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool
             old = read_dataset_yaml(out)
             new = resolved_config(cfg)
             old_cfg = dict(old.get("config") or {})
-            if "val" not in old_cfg and not (out / "val").exists():
-                old_cfg["val"] = new["val"]     # made before the val split existed: val is made fresh
+            for split in SPLITS:                # made before the split existed: the split is made fresh
+                if split not in old_cfg and not (out / split).exists():
+                    old_cfg[split] = new[split]
             diff = config_differences(old_cfg, new)
             if diff:
                 raise GenerationError(f"{out}: --resume refused, the dataset was made with a different config; "

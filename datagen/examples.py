@@ -9,7 +9,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from .config import DatagenError
+from .errors import DatagenError
 
 __all__ = ["examples_root", "copy_examples"]
 

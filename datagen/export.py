@@ -26,8 +26,9 @@ from tqdm import tqdm
 
 from . import bop
 from . import mesh as meshmod
-from .config import DatagenError
+from .errors import DatagenError
 from .model_files import mesh_vertex_colors, write_ply
+from .splits import TRAINING_SPLITS
 
 log = logging.getLogger(__name__)
 
@@ -63,9 +64,10 @@ def _check_inputs(root: Path, obj_id: int, out: Path, splits) -> tuple[Path, dic
     return model, info[obj_id], present
 
 
-def export_pvnet(root: str | Path, obj_id: int, out: str | Path, splits=("train_render", "train_fuse")) -> int:
-    """Export every image of ``splits`` that shows ``obj_id`` (visible); returns the number of images
-    written. The output is built in ``OUT.tmp`` and renamed, so a failed export leaves nothing behind.
+def export_pvnet(root: str | Path, obj_id: int, out: str | Path, splits=TRAINING_SPLITS) -> int:
+    """Export every image of ``splits`` (default: the training splits) that shows ``obj_id`` (visible);
+    returns the number of images written. The output is built in ``OUT.tmp`` and renamed, so a failed export
+    leaves nothing behind.
 
     Raises :class:`ExportError` for a folder that is not a dataset, an unknown object, a non-empty output
     folder, absent splits, or no image of the object."""

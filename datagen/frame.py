@@ -1,5 +1,6 @@
 """The data model every producer of images shares: a :class:`Frame` (one image, its camera, its depth) and its
-annotated :class:`Instance` objects, in the units and frames of DESIGN.md (mm, BOP/OpenCV camera frame).
+annotated :class:`Instance` objects, in the units and frames of docs/design.md (Units and frames: mm, the BOP/OpenCV
+camera frame).
 """
 
 from __future__ import annotations

@@ -19,9 +19,9 @@ import numpy as np
 
 from . import bop
 from .backgrounds import image_size
-from .config import DatagenError, resolve_path
+from .config import resolve_path
+from .errors import DatagenError
 from .geometry import project_points
-from .validation import check_fuse_config
 
 log = logging.getLogger(__name__)
 
@@ -236,22 +236,21 @@ def source_split_dir(ctx, root: str | Path | None = None) -> Path:
     """The folder of the fusion source split: ``<root>/train_render`` for ``source: train_render`` (``root``
     the dataset being generated, default ``ctx.cfg.output``), else the configured path (relative to the
     pipeline file's folder)."""
-    src = ctx.cfg.train_fuse.source
-    if src == "train_render":
-        return Path(root if root is not None else ctx.cfg.output) / "train_render"
-    return resolve_path(ctx.cfg, src)
+    fc = ctx.cfg.train_fuse
+    if fc.reads_dataset:
+        return Path(root if root is not None else ctx.cfg.output) / fc.source
+    return resolve_path(ctx.cfg, fc.source)
 
 
 def get_pool(ctx, root: str | Path | None = None) -> SourcePool:
     """The process's :class:`SourcePool` for ``ctx`` and the dataset ``root`` being generated (built at the
-    first call for a given source folder; a snapshot of the split at that time). Validates the fusion
-    settings first."""
+    first call for a given source folder; a snapshot of the split at that time). The fusion settings are
+    those :func:`datagen.validation.check_fuse_config` checked at load."""
     fc = ctx.cfg.train_fuse
     split = source_split_dir(ctx, root)
     key = (_POOL_KEY, str(Path(split).resolve()))
     pool = ctx.cache.get(key)
     if pool is None:
-        check_fuse_config(fc)
         pipeline = sorted(ctx.meshes)
         objects = pipeline
         if fc.source_objects:
@@ -260,7 +259,7 @@ def get_pool(ctx, root: str | Path | None = None) -> SourcePool:
                 raise ComposeError(f"'train_fuse.source_objects': object id(s) {unknown} are not in the "
                                    f"pipeline (objects: {pipeline})")
             objects = sorted(set(fc.source_objects))
-        expected = ({o: ctx.cfg.train_render.count for o in objects} if fc.source == "train_render" else None)
+        expected = {o: ctx.cfg.train_render.count for o in objects} if fc.reads_dataset else None
         pool = SourcePool(split, objects, fc.source_min_visib_fract, known_objects=pipeline,
                           hulls={o: ctx.hull[o] for o in objects}, expected_counts=expected)
         if fc.distractors > 0 and not pool.distractors:

@@ -14,25 +14,24 @@ and before a marker: a worker orphaned by a killed parent (loky workers go on wi
 soon as a later run takes the folder over, so it cannot write into a scene the new run finalises. A run
 refuses a folder whose owner is alive on this host.
 
-Seeds: image ``i`` of object ``o`` in split ``s`` draws all its randomness from
-``numpy.random.default_rng([seed, o, SPLIT_CODES[s], i])`` (``o = 0`` for multi-object splits), so the
-output is the same for any number of workers, any backend and any interruption. Every split has its own
-code (train_render 1, train_fuse 2, test 3, val 4), so no two splits share an image seed: ``val`` is made
-exactly like ``test`` (several objects rendered together over held-out backgrounds) from other seeds.
+Splits, their seeds and scene numbering are the split registry's (:mod:`datagen.splits`): image ``i`` of
+object ``o`` in split ``s`` draws all its randomness from ``numpy.random.default_rng([seed, o, SPLITS[s].code,
+i])`` (``o = 0`` for multi-object splits), so the output is the same for any number of workers, any backend and
+any interruption. Every split has its own code, so no two splits share an image seed: ``val`` is made exactly
+like ``test`` (several objects rendered together over held-out backgrounds) from other seeds.
 
-Scene numbering: per-object splits (train_render) put object ``o``'s image ``i`` in scene
-``o * 1000 + i // scene_size``; multi-object splits (train_fuse, test, val) in scene ``i // scene_size``.
+Phases (:data:`datagen.splits.PHASES`): the rendered splits (rendered, test, val) first; the fused split cuts
+out of the finished rendered split, so it runs second. With ``objects`` a subset, the fused split is skipped
+(with a warning) while the rendered split of some pipeline object is unfinished; a later run with ``--resume``
+makes it.
 
-Phases: the rendered, test and val splits first; the fused split cuts out of the finished rendered split, so
-it runs second. With ``objects`` a subset, the fused split is skipped (with a warning) while the rendered
-split of some pipeline object is unfinished; a later run with ``--resume`` makes it.
-
-Resume: the config (less its run-only keys) and the content digests of the inputs (datagen.inputs: meshes,
-materials, textures, the background photo list) must equal those in ``dataset.yaml``, else the run is refused
-naming what differs. Every finished scene is checked (datagen.integrity: each image's files exist, are not
-empty and end as their format ends); a scene with damaged images is reopened: the markers of its intact shards
-are rebuilt from its JSON files, it goes back to its temporary name, and the shards holding the damaged
-images are made again (the same bytes: an image depends on its seed alone).
+Resume: the config (less its output-neutral keys, :data:`datagen.config.OUTPUT_NEUTRAL_KEYS`) and the content
+digests of the inputs (datagen.inputs: meshes, materials, textures, the background photo list) must equal those
+in ``dataset.yaml``, else the run is refused naming what differs. Every finished scene is checked
+(datagen.integrity: each image's files exist, are not empty and end as their format ends); a scene with damaged
+images is reopened: the markers of its intact shards are rebuilt from its JSON files, it goes back to its
+temporary name, and the shards holding the damaged images are made again (the same bytes: an image depends on
+its seed alone).
 
 Overwrite: only a folder holding a ``dataset.yaml`` written by datagen is cleared, and only of the files a
 datagen dataset has, by name at every depth (:mod:`datagen.layout`: the dataset files, ``models/obj_*.ply``,
@@ -72,30 +71,19 @@ import numpy as np
 
 from .config import ConfigError, PipelineConfig, resolve_path
 from .context import get_context
-from .dataset_files import (
-    DATASET_ENTRIES,
-    RUN_ONLY_KEYS,
-    config_differences,
-    prepare_output,
-    read_dataset_yaml,
-    refuse_linked_folders,
-    write_dataset_files,
-)
+from .dataset_files import prepare_output, refuse_linked_folders, write_dataset_files
 from .inputs import input_digests
 from .runlock import RUN_FILE, GenerationError, claim_run, io_error, refuse_if_in_use, release_run
 from .shards import (
     DISK_FULL,
     DISK_MARGIN,
-    SPLIT_CODES,
     Shard,
     ShardResult,
     disk_full_error,
     done_marker,
     final_dir,
     finalize_scene,
-    frame_makers,
     human_bytes,
-    image_rng,
     pending_shards,
     plan_shards,
     reopen_damaged_scenes,
@@ -104,14 +92,12 @@ from .shards import (
     sweep_markers,
     tmp_scene_dir,
 )
-from .validation import check_fuse_config, check_plan_size
+from .splits import FUSE, PHASES, RENDER, SPLITS
+from .validation import check_plan_size
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Shard", "ShardResult", "plan_shards", "generate", "GenerationError", "SPLIT_CODES", "image_rng",
-           "frame_makers", "prepare_output", "write_dataset_files", "run_shard", "finalize_scene",
-           "pending_shards", "tmp_scene_dir", "config_differences", "RUN_FILE", "RUN_ONLY_KEYS",
-           "DATASET_ENTRIES", "read_dataset_yaml", "reopen_damaged_scenes"]
+__all__ = ["generate"]
 
 
 def _check_disk(root: Path, bytes_per_image: float, images_left: int) -> None:
@@ -208,17 +194,20 @@ class _Job:
             self._done.add(key)
 
     def defer_fusion_if_waiting(self) -> None:
-        """With ``objects`` a subset, fusion waits for the rendered split of every object."""
+        """With ``objects`` a subset, fusion (cutting out of this dataset's rendered split) waits for the
+        rendered split of every object."""
         cfg = self.cfg
-        if not (self.objects and cfg.train_fuse.source == "train_render"
-                and any(sh.split == "train_fuse" for sh in self.todo)):
+        fusing = sorted({sh.split for sh in self.todo if SPLITS[sh.split].phase == FUSE})
+        if not (self.objects and cfg.train_fuse.reads_dataset and fusing):
             return
-        others = [o for o in _unfinished_render_objects(self.root, cfg) if o not in self.objects]
+        source = SPLITS[cfg.train_fuse.source]
+        others = [o for o in _unfinished_objects(self.root, cfg, source.name) if o not in self.objects]
         if others:
-            self.skipped["train_fuse"] = (f"the rendered split of object(s) {others} is not finished; run "
-                                          f"again with --resume once it is")
-            log.warning("train_fuse skipped: %s", self.skipped["train_fuse"])
-            self.todo = [sh for sh in self.todo if sh.split != "train_fuse"]
+            for split in fusing:
+                self.skipped[split] = (f"the {source.short} split of object(s) {others} is not finished; run "
+                                       f"again with --resume once it is")
+                log.warning("%s skipped: %s", split, self.skipped[split])
+            self.todo = [sh for sh in self.todo if sh.split not in fusing]
 
     def execute(self, par_ctx, progress: bool) -> dict:
         import joblib
@@ -237,8 +226,7 @@ class _Job:
         phase_s: dict[str, float] = {}
         bar = tqdm(total=left, unit="img", disable=not progress or not left, desc="generate", smoothing=0.1)
         # fusion cuts out of the finished rendered split, so it runs as a second phase
-        phases = {"render": [sh for sh in self.todo if sh.split != "train_fuse"],
-                  "fuse": [sh for sh in self.todo if sh.split == "train_fuse"]}
+        phases = {phase: [sh for sh in self.todo if SPLITS[sh.split].phase == phase] for phase in PHASES}
         try:
             with par_ctx, warnings.catch_warnings():
                 # a shard that fails stops the run with its own one-line error: joblib's note that it cancelled
@@ -273,24 +261,24 @@ class _Job:
         return summary
 
 
-def _unfinished_render_objects(root: Path, cfg: PipelineConfig) -> list[int]:
-    all_render = [sh for sh in plan_shards(cfg) if sh.split == "train_render"]
-    return sorted({sh.obj_id for sh in all_render if not final_dir(root, scene_key(sh)).is_dir()})
+def _unfinished_objects(root: Path, cfg: PipelineConfig, split: str) -> list[int]:
+    """The objects whose images of the per-object split ``split`` are not all in finished scenes."""
+    shards = [sh for sh in plan_shards(cfg) if sh.split == split]
+    return sorted({sh.obj_id for sh in shards if not final_dir(root, scene_key(sh)).is_dir()})
 
 
 def _preflight(cfg: PipelineConfig, ctx) -> None:
     """Settings that cannot work, caught in the parent before anything is written: a shard plan too large to
-    hold (:func:`datagen.validation.check_plan_size`, for a config built in code), the fusion settings, a
-    missing fusion source, and a pose sampler that finds no acceptable pose (e.g. a mesh 1000 times too large
-    for its ``units``)."""
+    hold (:func:`datagen.validation.check_plan_size`, for a config built in code: planning it would fill the
+    memory first), a missing fusion source, and a pose sampler that finds no acceptable pose (e.g. a mesh 1000
+    times too large for its ``units``). The other settings were checked at load (:mod:`datagen.validation`)."""
     from .poses import PoseSamplingError
     check_plan_size(cfg)
-    if cfg.train_fuse.count:
-        check_fuse_config(cfg.train_fuse)
-        if cfg.train_fuse.source != "train_render" and not resolve_path(cfg, cfg.train_fuse.source).is_dir():
-            raise ConfigError(f"'train_fuse.source': {resolve_path(cfg, cfg.train_fuse.source)}: BOP split "
-                              f"folder not found")
-    if not (cfg.train_render.count or cfg.test.count or cfg.val.count):
+    if cfg.train_fuse.count and not cfg.train_fuse.reads_dataset \
+            and not resolve_path(cfg, cfg.train_fuse.source).is_dir():
+        raise ConfigError(f"'train_fuse.source': {resolve_path(cfg, cfg.train_fuse.source)}: BOP split "
+                          f"folder not found")
+    if not any(s.count(cfg) for s in SPLITS.values() if s.phase == RENDER):     # no split samples poses
         return
     for i, o in enumerate(cfg.objects):
         try:

@@ -1,7 +1,8 @@
 """Pinhole geometry shared by generation and evaluation: projection (as ``cv2.projectPoints``, no distortion),
 the image box of a projected object and of a mask.
 
-Pixel convention (DESIGN.md): pixel (col i, row j) is centred at integer coordinates (i, j).
+Pixel convention (docs/design.md, Pixel and camera conventions): pixel (col i, row j) is centred at integer
+coordinates (i, j).
 """
 
 from __future__ import annotations

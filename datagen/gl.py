@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import DatagenError
+from .errors import DatagenError
 
 __all__ = ["RendererError", "RENDERERS", "available_backends", "resolve_platform", "ENV_PLATFORM",
            "DEFAULT_PLATFORM"]

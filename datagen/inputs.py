@@ -59,7 +59,7 @@ def input_digests(cfg: PipelineConfig) -> dict[str, str]:
         p = resolve_path(cfg, cfg.poses.scene_gt)
         if p.is_file():
             out[f"poses.scene_gt {p}"] = _file_digest(p)
-    if cfg.train_fuse.count and cfg.train_fuse.source != "train_render":
+    if cfg.train_fuse.count and not cfg.train_fuse.reads_dataset:
         src = resolve_path(cfg, cfg.train_fuse.source)
         if src.is_dir():
             files = sorted((p for p in src.rglob("*") if p.is_file()), key=lambda p: p.relative_to(src).as_posix())

@@ -5,9 +5,10 @@ Pose coverage is the camera's viewing direction in the object frame, c = -R_m2c^
 atan2(c_y, c_x) and elevation asin(c_z / |c|), in degrees.
 
 Completeness, against ``dataset.yaml`` (what the run was asked to make): every object's model and keypoints,
-every split with a non-zero count, ``train_render.count`` images of every object, the count of the other
-splits, and no unfinished (temporary) scene. Damage, in every finished scene (datagen.integrity): each
-image's files exist, are not empty and end as their format ends; with ``verify`` every file is decoded too.
+every split of the registry (:mod:`datagen.splits`) with a non-zero count, that count of images of every
+object in a per-object split (``train_render``) and in all in the others, and no unfinished (temporary) scene.
+Damage, in every finished scene (datagen.integrity): each image's files exist, are not empty and end as their
+format ends; with ``verify`` every file is decoded too.
 The report lists each problem in ``problems``; the command exits 1 when there is any.
 """
 
@@ -21,16 +22,16 @@ import numpy as np
 
 from . import bop
 from .backgrounds import image_size
-from .config import DatagenError
+from .errors import DatagenError
 from .files import atomic_write_bytes
 from .geometry import project_points
-from .integrity import NO_DEPTH_SPLITS, check_scene
+from .integrity import check_scene
+from .splits import SPLITS
 
 log = logging.getLogger(__name__)
 
-__all__ = ["inspect_dataset", "InspectError", "box_corners", "draw_box", "SPLITS", "SHEET_NAME"]
+__all__ = ["inspect_dataset", "InspectError", "box_corners", "draw_box", "SHEET_NAME"]
 
-SPLITS = ("train_render", "train_fuse", "test", "val")
 SHEET_NAME = "inspect.png"
 _COLORS = [(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180),
            (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212)]
@@ -66,7 +67,8 @@ def _histogram(values: np.ndarray, lo: float, hi: float, bins: int) -> list[int]
 def _expected(root: Path, problems: list) -> dict | None:
     """What dataset.yaml says the dataset holds: {"objects": [ids], split: count, ...}; None (and a problem
     when the file is there but unusable) without it."""
-    from .generate import GenerationError, read_dataset_yaml
+    from .dataset_files import read_dataset_yaml
+    from .runlock import GenerationError
     if not (root / "dataset.yaml").exists():
         return None
     try:
@@ -139,8 +141,8 @@ def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: 
     if kp_file.is_file():
         try:
             kpts = bop.load_keypoints(kp_file)
-        except (bop.BopError, KeyError, TypeError, ValueError) as exc:
-            problems.append(f"keypoints.json: unreadable ({exc})")
+        except bop.BopError as exc:
+            problems.append(str(exc))
     elif ours:
         problems.append("keypoints.json: missing")
     size = None
@@ -161,13 +163,13 @@ def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: 
     report: dict = {"dataset": str(root), "objects": sorted(info), "expected": expected, "verified": bool(verify),
                     "splits": {}}
     all_records = []
-    for split in SPLITS:
+    for split, spec in SPLITS.items():
         want = (expected or {}).get(split, 0)
         split_dir = root / split
         if not split_dir.is_dir():
             if want:
                 problems.append(f"{split}: split missing (dataset.yaml asks for {want} images"
-                                f"{' per object' if split == 'train_render' else ''})")
+                                f"{' per object' if spec.per_object else ''})")
             continue
         for tmp in sorted(split_dir.glob(".*.tmp")):
             if tmp.is_dir():
@@ -175,7 +177,7 @@ def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: 
                                 f"--resume finishes it)")
         recs = []
         for scene in bop.list_scenes(split_dir):
-            chk = check_scene(scene, depth=split not in NO_DEPTH_SPLITS, decode=verify, size=size, root=root) \
+            chk = check_scene(scene, depth=spec.depth, decode=verify, size=size, root=root) \
                 if ours or verify else None
             if chk is not None:
                 problems += chk.problems()
@@ -190,14 +192,14 @@ def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: 
             recs += scene_recs
             all_records += [r for r in scene_recs if r.im_id not in damaged]
         if expected is not None:
-            if split == "train_render":
+            if spec.per_object:
                 per_obj: dict[int, int] = {}
                 for r in recs:
                     for inst in r.instances:
                         per_obj[inst.obj_id] = per_obj.get(inst.obj_id, 0) + 1
                 for oid in expected["objects"]:
                     if per_obj.get(oid, 0) != want:
-                        problems.append(f"train_render: object {oid} has {per_obj.get(oid, 0)} of {want} images")
+                        problems.append(f"{split}: object {oid} has {per_obj.get(oid, 0)} of {want} images")
             elif len(recs) != want:
                 problems.append(f"{split}: {len(recs)} of {want} images")
         if not recs:

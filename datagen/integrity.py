@@ -14,12 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from . import bop
-from .writer import SCENE_JSON
 
-__all__ = ["NO_DEPTH_SPLITS", "image_files", "file_problem", "check_scene", "SceneCheck"]
-
-#: splits whose images have no depth file (fused images are pasted, not rendered)
-NO_DEPTH_SPLITS = ("train_fuse",)
+__all__ = ["image_files", "file_problem", "check_scene", "SceneCheck"]
 
 _JPEG_END = b"\xff\xd9"
 _PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
@@ -123,7 +119,7 @@ def check_scene(scene: Path, depth: bool, decode: bool = False, size: tuple[int,
     scene = Path(scene)
     res = SceneCheck()
     data = {}
-    for name in SCENE_JSON:
+    for name in bop.SCENE_JSON:
         p = scene / name
         try:
             d = json.loads(p.read_text())

@@ -1,17 +1,17 @@
 """3D keypoints of an object: farthest point sampling (FPS) on the mesh vertices, plus the bounding-box centre.
 
-Convention (DESIGN.md, clean-pvnet's ``init_center=True``): the set starts as {bounding-box centre,
-(min + max) / 2}; ``num`` times, add the point whose squared distance to the nearest member of the set is
-largest (ties: the lowest index); return the added points in the order added (the centre is not among them).
-The keypoints of an object are those FPS points, then the centre as the last row. Units: those of the input,
-millimetres in this project (model frame).
+Convention (docs/design.md, Poses and keypoints; clean-pvnet's ``init_center=True``): the set starts as
+{bounding-box centre, (min + max) / 2}; ``num`` times, add the point whose squared distance to the nearest member
+of the set is largest (ties: the lowest index); return the added points in the order added (the centre is not
+among them). The keypoints of an object are those FPS points, then the centre as the last row. Units: those of
+the input, millimetres in this project (model frame).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .config import DatagenError
+from .errors import DatagenError
 
 __all__ = ["KeypointError", "farthest_point_sampling", "object_keypoints", "keypoints_json", "bbox_center"]
 

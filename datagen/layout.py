@@ -15,6 +15,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from .bop import SCENE_JSON
 from .runlock import GenerationError
 
 __all__ = ["Folder", "SCENE", "SPLIT", "MODELS", "IMAGE_FOLDERS", "remove_datagen_entries", "has_datagen_files",
@@ -63,7 +64,7 @@ SCENE = Folder.of({
     "depth": Folder.of({rf"{_ID}\.png": None}),
     "mask": Folder.of({rf"{_ID}_{_ID}\.png": None}),
     "mask_visib": Folder.of({rf"{_ID}_{_ID}\.png": None}),
-    r"scene_(gt|camera|gt_info|kpts)\.json": None,
+    **{re.escape(name): None for name in SCENE_JSON},
     rf"\.done_{_ID}\.json": None,
 })
 SPLIT = Folder.of({_ID: SCENE, rf"\.{_ID}\.tmp": SCENE})          # finished and temporary scenes

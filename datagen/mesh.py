@@ -1,6 +1,6 @@
 """Object meshes: load PLY / OBJ into millimetres, BOP ``models_info`` entries, BOP model PLYs.
 
-Two views of one mesh are kept apart (DESIGN.md):
+Two views of one mesh are kept apart (docs/design.md, Units and frames; Poses and keypoints):
 
 - ``Mesh.vertices`` / ``Mesh.faces``: the file's own vertices, in file order and number. Keypoints (FPS),
   the diameter, ADD and the BOP model PLY use these. A textured OBJ keeps its vertex count (trimesh's
@@ -30,7 +30,7 @@ from PIL import Image
 from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.distance import cdist
 
-from .config import DatagenError
+from .errors import DatagenError
 
 __all__ = [
     "MeshError", "Mesh", "load_mesh", "diameter", "sample_texture", "colors_to_unit", "mesh_input_files",

@@ -1,8 +1,8 @@
 """Object pose sampling and the camera rotations used by cut-and-paste fusion.
 
-Conventions (DESIGN.md): ``R_m2c`` (3, 3) maps model to camera coordinates, ``t_m2c`` (3,) mm; OpenCV camera
-(x right, y down, z forward); ``K`` (3, 3) in pixels; pixel (u, v) = (column, row), pixel centres at integer
-coordinates, so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5].
+Conventions (docs/design.md, Units and frames; Pixel and camera conventions): ``R_m2c`` (3, 3) maps model to
+camera coordinates, ``t_m2c`` (3,) mm; OpenCV camera (x right, y down, z forward); ``K`` (3, 3) in pixels; pixel
+(u, v) = (column, row), pixel centres at integer coordinates, so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5].
 
 Samplers (each has ``sample(rng) -> (R_m2c, t_m2c)``):
 
@@ -25,8 +25,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from datagen.bop import load_scene_gt
-from datagen.config import DatagenError, check_range
+from .bop import load_scene_gt
+from .config import check_range
+from .errors import DatagenError
 
 __all__ = [
     "PoseSamplingError", "PoseSample", "look_at_rotation", "inplane_rotation",
@@ -175,15 +176,6 @@ def visible_fraction(R_m2c: np.ndarray, t_m2c: np.ndarray, K: np.ndarray, width:
     return float(np.count_nonzero(inside)) / len(pc)
 
 
-def _check_camera(K, width, height) -> np.ndarray:
-    K = np.asarray(K, np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"K must be a finite 3x3 intrinsic matrix with positive focal lengths, got {K.tolist()}")
-    if int(width) <= 0 or int(height) <= 0:
-        raise ValueError(f"image size must be positive, got width={width} height={height}")
-    return K
-
-
 def _range(name: str, value, lo: float = -np.inf, hi: float = np.inf) -> tuple[float, float]:
     return check_range(value, name, lo, hi, error=PoseSamplingError)
 
@@ -221,7 +213,7 @@ class SpherePoseSampler:
                  azimuth_deg: Sequence[float] = (-180.0, 180.0), distance_mm: Sequence[float] = (500.0, 1100.0),
                  center_window: Sequence[float] = (0.15, 0.15, 0.85, 0.85), min_visible_fraction: float = 0.7,
                  max_tries: int = 100):
-        self.K = _check_camera(K, width, height)
+        self.K = np.asarray(K, np.float64)        # camera.K and the image size: checked at load (datagen.validation)
         self.K_inv = np.linalg.inv(self.K)
         self.width, self.height = int(width), int(height)
         self.points = _subsample(model_points)
@@ -345,7 +337,7 @@ class SceneGtPoseSampler:
         if self.check:
             if K is None or width is None or height is None or model_points is None:
                 raise PoseSamplingError("min_visible_fraction > 0 needs K, width, height and model_points")
-            self.K = _check_camera(K, width, height)
+            self.K = np.asarray(K, np.float64)
             self.width, self.height = int(width), int(height)
             self.points = _subsample(model_points)
         if int(max_tries) < 1:

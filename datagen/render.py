@@ -32,33 +32,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .gl import (
-    _STATE,
-    ENV_PLATFORM,
-    RENDERERS,
-    RendererError,
-    _context,
-    _import_pyrender,
-    available_backends,
-    resolve_platform,
-)
+from .gl import _STATE, RENDERERS, RendererError, _context, _import_pyrender, resolve_platform
 from .gpu_mesh import ObjectData, object_data
-from .lighting import (
-    DEFAULT_MATERIAL,
-    Light,
-    Lighting,
-    default_lighting,
-    kelvin_to_rgb,
-    sample_lighting,
-    sample_material,
-)
+from .lighting import DEFAULT_MATERIAL, Lighting, default_lighting
 from .pyrender_ext import gl_classes
 
-__all__ = [
-    "RendererError", "RENDERERS", "available_backends", "resolve_platform", "Renderer", "RenderOutput",
-    "get_renderer", "Light", "Lighting", "default_lighting", "sample_lighting", "sample_material",
-    "kelvin_to_rgb", "DEFAULT_MATERIAL", "DEFAULT_ZNEAR_MM", "DEFAULT_ZFAR_MM", "ENV_PLATFORM",
-]
+__all__ = ["Renderer", "RenderOutput", "get_renderer", "DEFAULT_ZNEAR_MM", "DEFAULT_ZFAR_MM"]
 
 log = logging.getLogger(__name__)
 
@@ -104,28 +83,14 @@ class RenderOutput:
     masks_visib: np.ndarray
 
 
-def _check_K(K) -> np.ndarray:
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise RendererError(f"K must be a finite (3, 3) matrix in pixels, got shape {K.shape}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or K[1, 0] != 0 or np.any(K[2] != [0.0, 0.0, 1.0]):
-        raise RendererError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
-    return K
-
-
-def _check_size(width, height):
-    if int(width) != width or int(height) != height or width < 1 or height < 1 or max(width, height) > 16384:
-        raise RendererError(f"image size must be positive integers up to 16384, got {width}x{height}")
-    return int(width), int(height)
-
-
 class Renderer:
     """Offscreen renderer of object instances at BOP poses (see the module docstring for conventions).
 
-    width, height: image size in pixels. platform: 'egl' | 'osmesa' | None (env DATAGEN_GL_PLATFORM, else
-    egl). msaa: 4x multisampled colour (masks and depth stay exact). recreate_every: colour frames after
-    which GL resources (and, on OSMesa, the context) are rebuilt to bound memory; None: the backend default
-    (OSMesa 300, EGL 0 = never). znear, zfar: clipping planes in mm.
+    width, height: image size in pixels (at most :data:`datagen.config.MAX_IMAGE_SIDE`; the camera's size and
+    ``K`` are checked when the pipeline loads, :mod:`datagen.validation`, and relied on here). platform: 'egl' |
+    'osmesa' | None (env DATAGEN_GL_PLATFORM, else egl). msaa: 4x multisampled colour (masks and depth stay
+    exact). recreate_every: colour frames after which GL resources (and, on OSMesa, the context) are rebuilt to
+    bound memory; None: the backend default (OSMesa 300, EGL 0 = never). znear, zfar: clipping planes in mm.
     """
 
     def __init__(self, width: int, height: int, platform: str | None = None, msaa: bool = False,
@@ -138,7 +103,7 @@ class Renderer:
             raise RendererError(f"recreate_every must be >= 0, got {recreate_every}")
         if not (0 < znear < zfar and np.isfinite(zfar)):
             raise RendererError(f"clipping planes must satisfy 0 < znear < zfar (mm), got {znear}, {zfar}")
-        self.width, self.height = _check_size(width, height)
+        self.width, self.height = int(width), int(height)
         self.msaa = bool(msaa)
         self.znear, self.zfar = float(znear), float(zfar)
         self._ctx = _context(self.platform)
@@ -178,7 +143,7 @@ class Renderer:
 
     def resize(self, width: int, height: int) -> None:
         """Change the image size; only the framebuffers are rebuilt (at the next render)."""
-        self.width, self.height = _check_size(width, height)
+        self.width, self.height = int(width), int(height)
 
     # -- objects --
 
@@ -290,7 +255,7 @@ class Renderer:
         """Render object instances.
 
         instances: list of ``(obj_id, R_m2c (3, 3), t_m2c (3,) mm)``; an object may appear several times.
-        K: (3, 3) intrinsics in pixels (OpenCV; skew allowed).
+        K: (3, 3) intrinsics in pixels (OpenCV; skew allowed), as ``camera.K`` is checked at load.
         lighting: :class:`Lighting` in the camera frame; None: :func:`default_lighting`.
         materials: None (``DEFAULT_MATERIAL``), one dict for all instances, or a list with a dict (or None)
             per instance, as from :func:`sample_material`.
@@ -303,7 +268,8 @@ class Renderer:
         """
         if self._gl is None:
             raise RendererError("render() on a closed Renderer; create a new one or use get_renderer()")
-        K = _check_K(K)
+        K = np.asarray(K, np.float64)
+        assert K.shape == (3, 3), f"K must be (3, 3), got {K.shape}"     # its values: checked at load (camera.K)
         insts = self._check_instances(instances)
         mats = self._check_materials(materials, len(insts))
         H, W = self.height, self.width

@@ -17,7 +17,7 @@ import uuid
 from pathlib import Path
 
 from . import bop
-from .config import DatagenError
+from .errors import DatagenError
 
 __all__ = ["GenerationError", "RUN_FILE", "io_error", "refuse_if_in_use", "claim_run", "release_run", "check_owner"]
 
@@ -38,10 +38,13 @@ def io_error(exc: OSError, what: str = "write") -> GenerationError:
 
 
 def _read_run(root: Path) -> dict | None:
+    """The run file's record, or None when there is none or it is not a run's (unreadable, cut short, or
+    JSON that is not a mapping): no owner."""
     try:
-        return json.loads((Path(root) / RUN_FILE).read_text())
+        rec = json.loads((Path(root) / RUN_FILE).read_text())
     except (OSError, ValueError):
         return None
+    return rec if isinstance(rec, dict) else None
 
 
 def _pid_alive(pid: int) -> bool:

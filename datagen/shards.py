@@ -6,10 +6,10 @@ written, an atomic marker ``.done_<first>.json`` holding its JSON entries. When 
 done the parent writes the scene JSON files and renames the folder to ``<split>/<scene>`` (see
 :mod:`datagen.generate` for resume, repair and the phases).
 
-Seeds: image ``i`` of object ``o`` in split ``s`` draws all its randomness from
-``numpy.random.default_rng([seed, o, SPLIT_CODES[s], i])`` (``o = 0`` for multi-object splits).
-Scene numbering: per-object splits (train_render) put object ``o``'s image ``i`` in scene
-``o * 1000 + i // scene_size``; multi-object splits (train_fuse, test, val) in scene ``i // scene_size``.
+Seeds and scene numbering are the split registry's (:mod:`datagen.splits`): image ``i`` of object ``o`` in
+split ``s`` draws all its randomness from ``numpy.random.default_rng([seed, o, SPLITS[s].code, i])`` (``o = 0``
+for multi-object splits); a per-object split puts object ``o``'s image ``i`` in scene ``o * 1000 + i //
+scene_size``, a multi-object split in scene ``i // scene_size``.
 """
 
 from __future__ import annotations
@@ -27,32 +27,24 @@ import numpy as np
 from . import bop
 from .config import PipelineConfig
 from .context import get_context
-from .integrity import NO_DEPTH_SPLITS, check_scene
+from .integrity import check_scene
 from .layout import SCENE, has_datagen_files, remove_datagen_entries, remove_temporary_files
 from .runlock import GenerationError, check_owner
-from .writer import make_scene_dirs, write_frame, write_scene_json
+from .splits import SPLITS
+from .writer import make_scene_dirs, read_scene_json, write_frame, write_scene_json
 
-__all__ = ["SPLIT_CODES", "PER_OBJECT_SPLITS", "image_rng", "frame_makers", "Shard", "ShardResult", "plan_shards",
-           "run_shard", "finalize_scene", "tmp_scene_dir", "pending_shards", "reopen_damaged_scenes"]
+__all__ = ["image_rng", "Shard", "ShardResult", "plan_shards", "run_shard", "finalize_scene", "tmp_scene_dir",
+           "pending_shards", "reopen_damaged_scenes"]
 
 log = logging.getLogger(__name__)
 
-SPLIT_CODES = {"train_render": 1, "train_fuse": 2, "test": 3, "val": 4}   # never renumber: they seed images
-PER_OBJECT_SPLITS = ("train_render",)
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 DISK_MARGIN = 1.05                  # the estimate of the space still needed, times this
 
 
 def image_rng(seed: int, obj_id: int, split: str, index: int) -> np.random.Generator:
     """The generator of one image; depends on (seed, object, split, index) alone."""
-    return np.random.default_rng([int(seed), int(obj_id), SPLIT_CODES[split], int(index)])
-
-
-def frame_makers() -> dict:
-    """{split: function making one frame}; imported on first use (they pull in the renderer)."""
-    from . import compose, scenes
-    return {"train_render": scenes.rendered_frame, "test": scenes.test_frame, "val": scenes.val_frame,
-            "train_fuse": compose.fused_frame}
+    return np.random.default_rng([int(seed), int(obj_id), SPLITS[split].code, int(index)])
 
 
 def human_bytes(nbytes: float) -> str:
@@ -89,8 +81,8 @@ class ShardResult:
 
 
 def plan_shards(cfg: PipelineConfig, objects: list[int] | None = None) -> list[Shard]:
-    """Every shard of the configured splits, in a fixed order (``objects`` restricts the per-object
-    splits)."""
+    """Every shard of the configured splits, in a fixed order (the registry's; ``objects`` restricts the
+    per-object splits)."""
     g = cfg.generate
     oids = objects or [o.id for o in cfg.objects]
     shards = []
@@ -101,11 +93,9 @@ def plan_shards(cfg: PipelineConfig, objects: list[int] | None = None) -> list[S
             for f in range(s0, min(s0 + g.scene_size, n), g.shard_size):
                 shards.append(Shard(split, oid, scene_id, f, min(g.shard_size, n - f, s0 + g.scene_size - f), s0))
 
-    for oid in oids:
-        add("train_render", oid, cfg.train_render.count, oid * 1000)
-    add("train_fuse", 0, cfg.train_fuse.count, 0)
-    add("test", 0, cfg.test.count, 0)
-    add("val", 0, cfg.val.count, 0)
+    for split in SPLITS.values():
+        for oid in (oids if split.per_object else [0]):
+            add(split.name, oid, split.count(cfg), split.first_scene(oid))
     return shards
 
 
@@ -159,23 +149,17 @@ def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
     t0 = time.perf_counter()
     root = Path(root)
     ctx = get_context(cfg)        # shared by configs differing in their output only: the root is passed on
-    maker = frame_makers()[shard.split]
+    split = SPLITS[shard.split]
     tmp = tmp_scene_dir(root, shard.split, shard.scene_id)
     entries = {}
     nbytes = 0
     try:
         check_owner(root, run_id)
         checked = time.monotonic()
-        make_scene_dirs(tmp, depth=shard.split not in NO_DEPTH_SPLITS)
+        make_scene_dirs(tmp, depth=split.depth)
         for k, im_id in enumerate(shard.im_ids):
             index = shard.first + k
-            rng = image_rng(cfg.seed, shard.obj_id, shard.split, index)
-            if shard.split in PER_OBJECT_SPLITS:
-                frame = maker(ctx, rng, shard.obj_id)
-            elif shard.split == "train_fuse":       # cuts out of this dataset's rendered split
-                frame = maker(ctx, rng, root=root)
-            else:
-                frame = maker(ctx, rng)
+            frame = split.frame(ctx, image_rng(cfg.seed, shard.obj_id, shard.split, index), shard.obj_id, root)
             if time.monotonic() - checked > _OWNER_CHECK_S:
                 check_owner(root, run_id)
                 checked = time.monotonic()
@@ -227,15 +211,6 @@ def final_dir(root: Path, key: tuple[str, int]) -> Path:
     return bop.scene_dir(root, key[0], key[1])
 
 
-def _scene_entries(scene: Path) -> dict[int, dict]:
-    """{im_id: {"gt", "camera", "info", "kpts"}} read back from a finished scene's JSON files (the shard
-    marker format)."""
-    parts = {"scene_gt.json": "gt", "scene_camera.json": "camera", "scene_gt_info.json": "info",
-             "scene_kpts.json": "kpts"}
-    data = {key: bop.load_json(scene / name, keys_to_int=True) for name, key in parts.items()}
-    return {im_id: {key: data[key][im_id] for key in parts.values()} for im_id in data["gt"]}
-
-
 def reopen_damaged_scenes(root: Path, by_scene: dict) -> dict[str, list[str]]:
     """Check every finished scene of ``by_scene`` ({(split, scene_id): [Shard, ...]}) with
     :func:`datagen.integrity.check_scene`; a scene with damaged or missing files goes back to its temporary
@@ -254,14 +229,14 @@ def reopen_damaged_scenes(root: Path, by_scene: dict) -> dict[str, list[str]]:
         if not has_datagen_files(final, SCENE):
             _reopen_user_folder(root, key)
             continue
-        chk = check_scene(final, depth=key[0] not in NO_DEPTH_SPLITS, root=Path(root))
+        chk = check_scene(final, depth=SPLITS[key[0]].depth, root=Path(root))
         if chk.ok:
             continue
         problems = chk.problems()
         entries = {}
         if not chk.scene_problems:
             try:
-                entries = _scene_entries(final)
+                entries = read_scene_json(final)
             except bop.BopError:
                 entries = {}
         redo = 0

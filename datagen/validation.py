@@ -9,8 +9,6 @@ import math
 
 from .config import (
     MAX_IMAGE_SIDE,
-    MAX_SCENE_ID,
-    SCENES_PER_OBJECT,
     ConfigError,
     FuseConfig,
     PipelineConfig,
@@ -18,8 +16,8 @@ from .config import (
     RenderConfig,
     _number,
     check_range,
-    scene_count,
 )
+from .splits import MAX_SCENE_ID, SCENES_PER_OBJECT, SPLITS, scene_count
 
 __all__ = ["BLEND_MODES", "MAX_SHARDS", "check_fuse_config", "check_plan_size", "plan_size", "validate"]
 
@@ -34,7 +32,7 @@ MAX_SHARDS = 1_000_000
 
 def check_fuse_config(cfg: FuseConfig, where: str = "<config>") -> None:
     """Validate the fusion settings (``train_fuse`` section); raises :class:`ConfigError` naming the file and
-    the key (at load time, from :func:`validate`; again where fusion starts on a config built in code)."""
+    the key. Run at load time, from :func:`validate`, only: fusion relies on it."""
     modes = cfg.blending
     if not isinstance(modes, (list, tuple)) or not modes:
         raise ConfigError(f"{where}: 'train_fuse.blending' must be a non-empty list of modes from {list(BLEND_MODES)}, "
@@ -81,8 +79,7 @@ def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
             raise ConfigError(f"{where}: 'objects[{i}].id' must be >= 1, got {o.id}")
         if o.units not in (None, "mm", "m"):
             raise ConfigError(f"{where}: 'objects[{i}].units' must be 'mm' or 'm', got {o.units!r}")
-    for key, n in (("train_render.count", cfg.train_render.count), ("train_fuse.count", cfg.train_fuse.count),
-                   ("test.count", cfg.test.count), ("val.count", cfg.val.count),
+    for key, n in (*((s.count_key, s.count(cfg)) for s in SPLITS.values()),
                    ("backgrounds.procedural_pool", cfg.backgrounds.procedural_pool)):
         if n < 0:
             raise ConfigError(f"{where}: '{key}' must be >= 0, got {n}")
@@ -108,13 +105,14 @@ def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
     _check_render(cfg.render, where)
     _check_scene_numbering(cfg, where)
     check_plan_size(cfg, where)
-    if cfg.train_fuse.count > 0 and cfg.train_fuse.source == "train_render" and cfg.train_render.count == 0:
+    if cfg.train_fuse.count > 0 and cfg.train_fuse.reads_dataset and cfg.train_render.count == 0:
         raise ConfigError(f"{where}: 'train_fuse.count' is {cfg.train_fuse.count} but 'train_render.count' is 0: "
                           f"fused images are cut out of the rendered split (train_fuse.source: train_render); "
                           f"render some images or name another 'train_fuse.source'")
 
 
 def _check_K(K, where: str) -> None:
+    """The camera matrix, the one check of it: the pose samplers and the renderer rely on it."""
     if (not isinstance(K, list) or len(K) != 3 or any(not isinstance(r, list) or len(r) != 3 for r in K)
             or not all(_number(v) for r in K for v in r)):
         raise ConfigError(f"{where}: 'camera.K' must be a 3x3 list of lists of numbers, got {K!r}")
@@ -156,42 +154,44 @@ def _check_render(r: RenderConfig, where: str) -> None:
 
 
 def _check_scene_numbering(cfg: PipelineConfig, where: str) -> None:
-    """Scene folders are 6-digit numbers. The rendered split puts object o's scene n at o * 1000 + n, so it
-    needs object ids <= 999 and at most 1000 scenes per object; the other splits number scenes 0, 1, ...
-    Configs that would overflow or collide are refused here, before anything is rendered."""
+    """Scene folders are 6-digit numbers. A per-object split (the rendered split) puts object o's scene n at
+    o * 1000 + n, so it needs object ids <= 999 and at most 1000 scenes per object; the other splits number
+    scenes 0, 1, ... (datagen.splits). Configs that would overflow or collide are refused here, before anything
+    is rendered."""
     g = cfg.generate
-    if cfg.train_render.count > 0:
+    for split in SPLITS.values():
+        count = split.count(cfg)
+        n = scene_count(count, g.scene_size)
+        if not split.per_object:
+            if n - 1 > MAX_SCENE_ID:
+                raise ConfigError(f"{where}: '{split.count_key}' {count} in scenes of "
+                                  f"'generate.scene_size' {g.scene_size} gives {n} scenes, more than 6-digit scene "
+                                  f"ids allow; raise generate.scene_size")
+            continue
+        if count == 0:
+            continue
         for i, o in enumerate(cfg.objects):
             if o.id * SCENES_PER_OBJECT > MAX_SCENE_ID:
                 raise ConfigError(
-                    f"{where}: 'objects[{i}].id' is {o.id}, but the rendered split puts object o's images in "
-                    f"6-digit scenes o * {SCENES_PER_OBJECT} + n, so object ids must be <= "
+                    f"{where}: 'objects[{i}].id' is {o.id}, but the {split.short} split puts object o's images "
+                    f"in 6-digit scenes o * {SCENES_PER_OBJECT} + n, so object ids must be <= "
                     f"{MAX_SCENE_ID // SCENES_PER_OBJECT} (renumber the object)")
-        n = scene_count(cfg.train_render.count, g.scene_size)
         if n > SCENES_PER_OBJECT:
-            need = -(-cfg.train_render.count // SCENES_PER_OBJECT)
+            need = -(-count // SCENES_PER_OBJECT)
             raise ConfigError(
-                f"{where}: 'train_render.count' {cfg.train_render.count} in scenes of 'generate.scene_size' "
+                f"{where}: '{split.count_key}' {count} in scenes of 'generate.scene_size' "
                 f"{g.scene_size} gives {n} scenes per object, but object o's scenes are o * {SCENES_PER_OBJECT} + n "
                 f"(at most {SCENES_PER_OBJECT}, else they collide with the next object's); raise "
                 f"generate.scene_size to >= {need}")
-    for key in ("train_fuse", "test", "val"):
-        n = scene_count(getattr(cfg, key).count, g.scene_size)
-        if n - 1 > MAX_SCENE_ID:
-            raise ConfigError(f"{where}: '{key}.count' {getattr(cfg, key).count} in scenes of "
-                              f"'generate.scene_size' {g.scene_size} gives {n} scenes, more than 6-digit scene "
-                              f"ids allow; raise generate.scene_size")
 
 
 def plan_size(cfg: PipelineConfig) -> dict[str, int]:
-    """{count key: shards it gives} of a run of ``cfg`` (every object's rendered split), without planning it:
+    """{count key: shards it gives} of a run of ``cfg`` (a per-object split once per object), without planning it:
     scenes hold whole shards (``scene_size`` is a multiple of ``shard_size``), so a split of n images has
     ceil(n / shard_size) shards."""
     size = cfg.generate.shard_size
-    shards = {key: -(-getattr(cfg, key.split(".")[0]).count // size)
-              for key in ("train_render.count", "train_fuse.count", "test.count", "val.count")}
-    shards["train_render.count"] *= len(cfg.objects)
-    return shards
+    return {s.count_key: -(-s.count(cfg) // size) * (len(cfg.objects) if s.per_object else 1)
+            for s in SPLITS.values()}
 
 
 def check_plan_size(cfg: PipelineConfig, where: str = "<config>") -> None:
@@ -202,8 +202,9 @@ def check_plan_size(cfg: PipelineConfig, where: str = "<config>") -> None:
     if total <= MAX_SHARDS:
         return
     key = max(shards, key=shards.get)
-    count = getattr(cfg, key.split(".")[0]).count
-    per_object = f" x {len(cfg.objects)} objects" if key == "train_render.count" and len(cfg.objects) > 1 else ""
+    split = SPLITS[key.removesuffix(".count")]
+    count = split.count(cfg)
+    per_object = f" x {len(cfg.objects)} objects" if split.per_object and len(cfg.objects) > 1 else ""
     raise ConfigError(f"{where}: '{key}' {count}{per_object} gives {shards[key]} shards of 'generate.shard_size' "
                       f"{cfg.generate.shard_size} ({total} shards in all), but a run plans at most {MAX_SHARDS} "
                       f"shards (the plan is held in memory); lower the count, or raise generate.shard_size "

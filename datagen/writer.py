@@ -1,7 +1,8 @@
 """Writing one generated image and its per-instance ground truth into a BOP scene folder.
 
 A generator (rendered, fused, test) produces a :class:`Frame`; :func:`write_frame` encodes its files and
-returns the JSON entries; :func:`write_scene_json` writes a scene's (or shard's) JSON files.
+returns the JSON entries; :func:`write_scene_json` writes a scene's (or shard's) JSON files and
+:func:`read_scene_json` reads them back as entries.
 """
 
 from __future__ import annotations
@@ -20,9 +21,7 @@ from .geometry import mask_bbox
 from .layout import IMAGE_FOLDERS, refuse_linked_folder
 from .png import encode_png
 
-__all__ = ["write_frame", "write_scene_json", "gt_info_entry", "make_scene_dirs", "SCENE_JSON"]
-
-SCENE_JSON = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_kpts.json")
+__all__ = ["write_frame", "write_scene_json", "read_scene_json", "gt_info_entry", "make_scene_dirs"]
 
 log = logging.getLogger(__name__)
 
@@ -108,10 +107,16 @@ def make_scene_dirs(scene: Path, depth: bool = True) -> None:
 
 
 def write_scene_json(scene: Path, entries: dict[int, dict]) -> None:
-    """Write the four scene JSON files from {im_id: write_frame(...) result}."""
+    """Write the four scene JSON files (:data:`datagen.bop.SCENE_JSON`) from {im_id: write_frame(...) result}."""
     scene = Path(scene)
-    parts = {"scene_gt.json": "gt", "scene_camera.json": "camera", "scene_gt_info.json": "info",
-             "scene_kpts.json": "kpts"}
-    for name, key in parts.items():
+    for name, key in bop.SCENE_JSON.items():
         _unlink_old(scene / name)
         (scene / name).write_text(bop.dump_json({i: e[key] for i, e in entries.items()}))
+
+
+def read_scene_json(scene: Path) -> dict[int, dict]:
+    """{im_id: {"gt", "camera", "info", "kpts"}} read back from a finished scene's JSON files (what
+    :func:`write_scene_json` was given); :class:`datagen.bop.BopError` naming a file that is missing or not
+    JSON."""
+    data = {key: bop.load_json(Path(scene) / name, keys_to_int=True) for name, key in bop.SCENE_JSON.items()}
+    return {im_id: {key: data[key][im_id] for key in bop.SCENE_JSON.values()} for im_id in data["gt"]}

@@ -1,9 +1,10 @@
 """Training augmentation: one affine per sample (resize to the training size, scale, rotation, crop) and
 photometric jitter (brightness, contrast, saturation, hue, blur), after clean-pvnet's training transforms.
 
-Pixel convention (DESIGN.md): x = column, y = row, pixel (i, j) centred at integer coordinates; an image of
-width W covers x in [-0.5, W - 0.5]. ``cv2.warpAffine(src, M)`` computes ``dst(x, y) = src(M^-1 (x, y))`` on
-integer pixel centres in that same convention, so a keypoint p of the source maps exactly to ``M @ [p, 1]``.
+Pixel convention (docs/design.md, "Pixel and camera conventions"): x = column, y = row, pixel (i, j) centred at
+integer coordinates; an image of width W covers x in [-0.5, W - 0.5]. ``cv2.warpAffine(src, M)`` computes
+``dst(x, y) = src(M^-1 (x, y))`` on integer pixel centres in that same convention, so a keypoint p of the source
+maps exactly to ``M @ [p, 1]``.
 
 Matrices: every affine here is (3, 3) float64 mapping *source* pixel coordinates (the full-size image the
 mask and the annotated keypoints refer to) to *output* pixel coordinates; :func:`augment` returns its top

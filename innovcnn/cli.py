@@ -74,7 +74,7 @@ def cmd_run(args) -> int:
 
 def cmd_predict(args) -> int:
     from .config import load_sections
-    from .evaluate import EvaluationError
+    from .errors import EvaluationError
     from .pipeline import object_ids, runs_root
     from .predict import Predictor, parse_K, predict_images
     cfg = _load(args)
@@ -84,7 +84,7 @@ def cmd_predict(args) -> int:
     except ValueError as exc:
         raise EvaluationError(str(exc)) from None
     images = _image_files(args.images)
-    ids = object_ids(cfg, args.objects or ev.objects)
+    ids = object_ids(cfg, args.objects or ev.objects, EvaluationError)
     pred = Predictor(cfg.output, runs_root(cfg, args.runs), ids, ev, refine=not args.no_refine, device=args.device)
     done = predict_images(pred, images, K, args.out, strict=args.strict)
     print(json.dumps({**done, "objects": ids, "out": str(args.out)}))
@@ -93,7 +93,7 @@ def cmd_predict(args) -> int:
 
 def _image_files(items: list[str]) -> list[Path]:
     """The images named on the command line: files as given, folders' image files (by suffix) sorted by name."""
-    from .evaluate import EvaluationError
+    from .errors import EvaluationError
     from .predict import IMAGE_SUFFIXES
     images = []
     for item in items:

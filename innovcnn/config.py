@@ -1,6 +1,8 @@
 """innovcnn's sections of the pipeline file: ``pvnet``, ``innov`` and ``evaluate``.
 
-Parsed with datagen's typed loader, so unknown keys and wrong types are errors naming the key and file.
+Parsed with datagen's typed loader, so unknown keys and wrong types are errors naming the key and file; every
+check of their values is made here, once per command (:func:`load_sections`, whose typed :class:`Sections` the
+stages take).
 Defaults: PVNet follows clean-pvnet (Adam 1e-3 halved every 20 epochs, batch 32, 240 epochs); the Innovation CNN
 follows the paper (Adam 1e-3 x 0.85 every 10 epochs down to 1e-5, batch 64, 50 epochs; T = 2 updates with
 alpha = 0.6 and gamma = 10); both at a quarter of 640x480; alpha = 0.01 at test time. With ``max_steps`` the
@@ -11,17 +13,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
-from datagen.config import ConfigError, PipelineConfig, from_dict
+from datagen.config import ConfigError, PipelineConfig, from_dict, resolve_path
 
 from .augment import AugmentConfig
 from .sources import parse_train_sources, setting_path
 
-__all__ = ["PVNetTrainConfig", "InnovTrainConfig", "EvaluateConfig", "ZoomConfig", "load_sections",
-           "learning_rate", "LR_SCHEDULES"]
-
-LR_SCHEDULES = ("paper", "step", "halve", "cosine")
+__all__ = ["PVNetTrainConfig", "InnovTrainConfig", "EvaluateConfig", "ZoomConfig", "Sections", "load_sections",
+           "check_training", "min_visib", "learning_rate"]
 
 
 @dataclass
@@ -161,35 +161,51 @@ def min_visib(ev: EvaluateConfig) -> float:
     return 0.1 if ev.data is not None else 0.0
 
 
-def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> tuple:
-    """(PVNetTrainConfig, InnovTrainConfig, EvaluateConfig) from the pipeline's raw sections."""
+class Sections(NamedTuple):
+    """The pipeline's ``pvnet``, ``innov`` and ``evaluate`` sections, typed and checked (:func:`load_sections`)."""
+    pvnet: PVNetTrainConfig
+    innov: InnovTrainConfig
+    evaluate: EvaluateConfig
+
+
+def load_sections(cfg: PipelineConfig, where: str = "<pipeline>") -> Sections:
+    """The pipeline's raw sections as typed configs, every value checked (naming the file ``where`` and the
+    key) and every path resolved against the pipeline file's folder."""
     pv = from_dict(PVNetTrainConfig, cfg.pvnet, where, prefix="pvnet.")
     inn = from_dict(InnovTrainConfig, cfg.innov, where, prefix="innov.")
     ev = from_dict(EvaluateConfig, cfg.evaluate, where, prefix="evaluate.")
     _check_evaluate_data(ev, cfg.base_dir, where)
-    for name, c in (("pvnet", pv), ("innov", inn)):
-        c.train_sources = parse_train_sources(c.train_sources, cfg.base_dir, where, f"{name}.train_sources")
-        if not 0 <= c.zoom.prob <= 1 or not 0 < c.zoom.fill <= 1 or c.zoom.shift < 0 or \
-                len(c.zoom.fill_jitter) != 2 or not 0 < c.zoom.fill_jitter[0] <= c.zoom.fill_jitter[1]:
-            raise ConfigError(f"{where}: '{name}.zoom' needs prob in [0, 1], fill in (0, 1], shift >= 0 and "
-                              f"fill_jitter [min, max] with 0 < min <= max")
-        if c.prefetch < 0:
-            raise ConfigError(f"{where}: '{name}.prefetch' must be >= 0 (batches loaded ahead by a thread)")
-        if c.num_threads < 0:
-            raise ConfigError(f"{where}: '{name}.num_threads' must be >= 0 (0: the cores less the loader's workers)")
-        if c.num_workers < -1:
-            raise ConfigError(f"{where}: '{name}.num_workers' must be >= 0, or -1 for the cores per rank less one")
-        if not c.loss_beta >= 0:
-            raise ConfigError(f"{where}: '{name}.loss_beta' must be >= 0, got {c.loss_beta!r}")
-        if c.lr_min <= 0 or c.lr_min > c.lr or c.warmup_steps < 0:
-            raise ConfigError(f"{where}: '{name}.lr_min' must be in (0, lr] and '{name}.warmup_steps' >= 0")
-        if c.height % 8 or c.width % 8 or c.height <= 0 or c.width <= 0:
-            raise ConfigError(f"{where}: '{name}.height' and '{name}.width' must be positive multiples of 8")
-        if c.batch_size < 1 or c.epochs < 1:
-            raise ConfigError(f"{where}: '{name}.batch_size' and '{name}.epochs' must be >= 1")
-    if inn.T < 1:
-        raise ConfigError(f"{where}: 'innov.T' must be >= 1")
-    return pv, inn, ev
+    if ev.test_targets:
+        ev.test_targets = str(resolve_path(cfg, ev.test_targets))
+    check_training(pv, "pvnet", cfg.base_dir, where)
+    check_training(inn, "innov", cfg.base_dir, where)
+    return Sections(pv, inn, ev)
+
+
+def check_training(c: PVNetTrainConfig, name: str, base_dir: str, where: str) -> None:
+    """Check the values of a training section ``name`` (``pvnet``, ``innov`` or an ablation variant of it) and
+    resolve its ``train_sources``; a bad value is a :class:`ConfigError` naming ``where`` and the key."""
+    c.train_sources = parse_train_sources(c.train_sources, base_dir, where, f"{name}.train_sources")
+    if not 0 <= c.zoom.prob <= 1 or not 0 < c.zoom.fill <= 1 or c.zoom.shift < 0 or \
+            len(c.zoom.fill_jitter) != 2 or not 0 < c.zoom.fill_jitter[0] <= c.zoom.fill_jitter[1]:
+        raise ConfigError(f"{where}: '{name}.zoom' needs prob in [0, 1], fill in (0, 1], shift >= 0 and "
+                          f"fill_jitter [min, max] with 0 < min <= max")
+    if c.prefetch < 0:
+        raise ConfigError(f"{where}: '{name}.prefetch' must be >= 0 (batches loaded ahead by a thread)")
+    if c.num_threads < 0:
+        raise ConfigError(f"{where}: '{name}.num_threads' must be >= 0 (0: the cores less the loader's workers)")
+    if c.num_workers < -1:
+        raise ConfigError(f"{where}: '{name}.num_workers' must be >= 0, or -1 for the cores per rank less one")
+    if not c.loss_beta >= 0:
+        raise ConfigError(f"{where}: '{name}.loss_beta' must be >= 0, got {c.loss_beta!r}")
+    if c.lr_min <= 0 or c.lr_min > c.lr or c.warmup_steps < 0:
+        raise ConfigError(f"{where}: '{name}.lr_min' must be in (0, lr] and '{name}.warmup_steps' >= 0")
+    if c.height % 8 or c.width % 8 or c.height <= 0 or c.width <= 0:
+        raise ConfigError(f"{where}: '{name}.height' and '{name}.width' must be positive multiples of 8")
+    if c.batch_size < 1 or c.epochs < 1:
+        raise ConfigError(f"{where}: '{name}.batch_size' and '{name}.epochs' must be >= 1")
+    if isinstance(c, InnovTrainConfig) and c.T < 1:
+        raise ConfigError(f"{where}: '{name}.T' must be >= 1")
 
 
 def learning_rate(c: PVNetTrainConfig, epoch: int, step: int = 0, steps_per_epoch: int = 1) -> float:

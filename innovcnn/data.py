@@ -32,15 +32,13 @@ from torch.utils.data import Dataset
 
 from datagen.bop import BopError, iter_split, load_keypoints
 from datagen.geometry import project_points
-from datagen.targets import vector_field
-from innovcnn.augment import AugmentConfig, sample_zoom_affine
-from innovcnn.augment import augment as augment_sample
-from innovcnn.fields import vector_field_torch as batch_vector_field  # the loader's name for it
 
+from .augment import AugmentConfig, sample_zoom_affine
+from .augment import augment as augment_sample
 from .errors import InnovcnnError
+from .fields import vector_field
 
-__all__ = ["DatasetError", "PoseDataset", "IMAGENET_MEAN", "IMAGENET_STD", "batch_vector_field", "normalize_image",
-           "jpeg_reduction",
+__all__ = ["DatasetError", "PoseDataset", "IMAGENET_MEAN", "IMAGENET_STD", "normalize_image", "jpeg_reduction",
            "read_image", "read_mask", "worker_init_fn"]
 
 log = logging.getLogger(__name__)
@@ -164,7 +162,7 @@ class PoseDataset(Dataset):
         min_visib_fract: keep instances whose ``scene_gt_info.json`` ``visib_fract`` is at least this.
         return_raw: add ``img_raw`` (3, h, w) uint8 RGB to each sample.
         with_vertex: compute ``vertex`` here. False leaves it out, for a trainer that computes it per batch
-            on its device with :func:`batch_vector_field` (the 2K-channel float32 field is most of what
+            on its device with :func:`innovcnn.fields.vector_field_torch` (the 2K-channel float32 field is most of what
             DataLoader workers ship through shared memory: 1.4 MB a sample at 120x160, K = 9).
         reduced_decode: decode JPEGs at 1/2, 1/4 or 1/8 size where the output is that much smaller.
         check_files: verify at construction that every image and mask file exists.
@@ -182,10 +180,11 @@ class PoseDataset(Dataset):
     * ``img`` (3, h, w) float32 normalised RGB; ``img_raw`` (3, h, w) uint8 RGB with ``return_raw``;
     * ``mask`` (h, w) uint8 visible mask of the instance (0/1);
     * ``vertex`` (2K, h, w) float32 unit vectors to the keypoints inside the mask
-      (:func:`datagen.targets.vector_field`; absent with ``with_vertex=False``);
+      (:func:`innovcnn.fields.vector_field`; absent with ``with_vertex=False``);
     * ``kpts_2d`` (K, 2) float32 output pixels; ``kpts_3d`` (K, 3) float32 mm, model frame;
     * ``K`` (3, 3) float32: ``A @ K_source`` with A the 3x3 form of ``affine``;
-    * ``affine`` (2, 3) float32, source -> output pixels (``kpts_2d = affine @ [x, y, 1]``);
+    * ``affine`` (2, 3) float64, source -> output pixels (``kpts_2d = affine @ [x, y, 1]``), the affine the image
+      was warped with (float64, so that ``affine @ K_source`` is the output camera to float64 precision);
     * ``R_m2c`` (3, 3), ``t_m2c`` (3,) mm float32, the unaugmented pose; ``obj_id``, ``index`` int64 scalars.
 
     ``K @ (R_m2c @ X + t_m2c)`` (divided by depth) equals ``kpts_2d`` exactly for every augmentation, because
@@ -380,7 +379,7 @@ class PoseDataset(Dataset):
 
     def __getitem__(self, index) -> dict:
         """Sample ``index`` of the current epoch, or of epoch e for a key ``(e, index)`` (what a persistent
-        DataLoader's workers are given, see :class:`innovcnn.train._EpochBatches`)."""
+        DataLoader's workers are given, see :class:`innovcnn.loader.BatchLoader`)."""
         epoch = self.epoch
         if isinstance(index, tuple):
             epoch, index = index
@@ -395,7 +394,7 @@ class PoseDataset(Dataset):
             "kpts_2d": torch.from_numpy(kpts.astype(np.float32)),
             "kpts_3d": torch.from_numpy(self.kpts_3d.astype(np.float32)),
             "K": torch.from_numpy((A @ self._K[index]).astype(np.float32)),
-            "affine": torch.from_numpy(M.astype(np.float32)),
+            "affine": torch.from_numpy(np.ascontiguousarray(M, np.float64)),
             "R_m2c": torch.from_numpy(self._R[index].astype(np.float32)),
             "t_m2c": torch.from_numpy(self._t[index].astype(np.float32)),
             "obj_id": torch.tensor(self.obj_id, dtype=torch.int64),

@@ -16,10 +16,11 @@ from .data import PoseDataset
 from .errors import TrainError
 from .fields import vector_field_torch
 
-__all__ = ["ddp_batch_rule", "loader_workers", "collate"]
+__all__ = ["init_distributed", "barrier", "ddp_batch_rule", "loader_workers", "epoch_batches", "collate", "BatchLoader",
+           "batch_to_device"]
 
 
-def _distributed(dev: torch.device) -> tuple[int, int, torch.device]:
+def init_distributed(dev: torch.device) -> tuple[int, int, torch.device]:
     """(rank, world size, this rank's device) under torchrun (WORLD_SIZE > 1), else (0, 1, ``dev``). The device
     asked for decides: NCCL and ``cuda:(LOCAL_RANK % device_count)`` for CUDA, gloo on the CPU."""
     ws = int(os.environ.get("WORLD_SIZE", "1"))
@@ -56,12 +57,12 @@ def loader_workers(num_workers: int) -> int:
     return max(1, cores_per_rank() - 1)
 
 
-def _barrier(world: int) -> None:
+def barrier(world: int) -> None:
     if world > 1:
         torch.distributed.barrier()
 
 
-def _epoch_batches(n: int, batch: int, seed: int, epoch: int, rank: int, world: int,
+def epoch_batches(n: int, batch: int, seed: int, epoch: int, rank: int, world: int,
                    p: np.ndarray | None = None) -> list[np.ndarray]:
     """The batches of an epoch: a permutation from (seed, epoch), this rank's share, full batches only
     (a dataset smaller than a batch gives one short batch). Under DDP the permutation is padded by wrapping
@@ -150,7 +151,7 @@ def _prefetched(make, items, ahead: int):
 _END = object()
 
 
-class _Loader:
+class BatchLoader:
     """Collated batches of given indices: in this process (``workers`` 0; with ``prefetch`` > 0 a thread of
     this process prepares that many batches ahead of the step), or from one DataLoader whose workers persist
     over epochs (pinned memory on CUDA)."""
@@ -183,7 +184,7 @@ class _Loader:
         return iter(self.dl)
 
 
-def _stack(samples, device: torch.device) -> dict:
+def batch_to_device(samples, device: torch.device) -> dict:
     """A batch (a list of samples, or a :func:`collate`'d dict) on ``device``; the vector-field target is
     computed there from the augmented mask and keypoints (the loader leaves it out: it is most of a sample's
     bytes)."""

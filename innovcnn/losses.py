@@ -1,4 +1,5 @@
-"""Training losses of PVNet and the Innovation CNN (DESIGN.md, "Networks"; paper, "Training Loss").
+"""Training losses of PVNet and the Innovation CNN (docs/design.md, "Vector-field targets"; paper,
+"Training Loss").
 
 All field losses are smooth-L1 (beta = 1 by default) summed over the mask pixels and channels. ``norm="image"``
 (the default) divides by (C x mask pixels) per image and averages over the batch, an image with an empty mask

@@ -1,8 +1,9 @@
 """Pose and state metrics: ADD, ADD-S, 2D projection, State Distance, symmetry and unit checks.
 
-Conventions (DESIGN.md): model points ``pts`` (N, 3) in mm in the model frame; poses map model to camera,
-x_cam = R @ X + t, R (3, 3), t (3,) or BOP's (3, 1), mm; ``K`` the 3x3 camera matrix, pixels. Argument
-order follows bop_toolkit's ``pose_error`` (R_est, t_est, R_gt, t_gt, [K,] pts).
+Conventions (docs/design.md, "Units and frames"; "Poses and keypoints"): model points ``pts`` (N, 3) in mm in
+the model frame; poses map model to camera, x_cam = R @ X + t, R (3, 3), t (3,) or BOP's (3, 1), mm; ``K`` the
+3x3 camera matrix, pixels. Argument order follows bop_toolkit's ``pose_error`` (R_est, t_est, R_gt, t_gt, [K,]
+pts).
 A non-finite estimated pose (a failed PnP) scores ``inf``, which every ``*_correct`` helper counts as wrong.
 """
 

@@ -3,7 +3,9 @@
 Each stage resumes: generation with ``--resume``; a model whose run holds ``done.json`` is not trained
 again, an interrupted one continues from its checkpoint; evaluation is rerun (it is cheap next to training).
 Run layout: ``RUNS/pvnet/obj_XXXXXX/``, ``RUNS/innov/obj_XXXXXX/``, ``RUNS/report/``, where RUNS defaults to
-``<dataset output>_runs``.
+``<dataset output>_runs``. The ``pvnet``, ``innov`` and ``evaluate`` sections are parsed and checked once per
+command (:func:`innovcnn.config.load_sections`); a stage takes them typed (``sections``), or parses them itself
+when called alone.
 """
 
 from __future__ import annotations
@@ -18,12 +20,13 @@ from pathlib import Path
 
 import yaml
 
-from datagen.config import PipelineConfig, resolve_path, to_dict
+from datagen.config import PipelineConfig, to_dict
 from datagen.files import atomic_write_text
 
-from .checkpoints import file_digest, run_lock
-from .config import load_sections
-from .train import TrainError, run_dir, train
+from .checkpoints import config_differences, data_digest, file_digest, run_dir, run_lock
+from .config import Sections, load_sections
+from .errors import EvaluationError, TrainError
+from .train import train
 
 log = logging.getLogger(__name__)
 
@@ -34,25 +37,28 @@ def runs_root(cfg: PipelineConfig, out: str | Path | None = None) -> Path:
     return Path(out) if out else Path(str(cfg.output).rstrip("/") + "_runs")
 
 
-def object_ids(cfg: PipelineConfig, chosen: list | None) -> list[int]:
+def object_ids(cfg: PipelineConfig, chosen: list | None, error: type = TrainError) -> list[int]:
+    """The object ids ``chosen`` (every object of the pipeline where empty); ``error`` (the stage's error
+    class) names those the pipeline does not have."""
     ids = [o.id for o in cfg.objects]
     if chosen:
         bad = [i for i in chosen if i not in ids]
         if bad:
-            raise TrainError(f"objects {bad} are not in the pipeline (objects: {ids})")
+            raise error(f"objects {bad} are not in the pipeline (objects: {ids})")
         return list(chosen)
     return ids
 
 
 def train_stage(cfg: PipelineConfig, kind: str, data: Path, runs: Path, resume: bool = True,
                 device: str | None = None, where: str = "<pipeline>", progress: bool = True, tc=None,
-                pvnet_runs: Path | None = None, restart: bool = False) -> dict:
+                pvnet_runs: Path | None = None, restart: bool = False, sections: Sections | None = None) -> dict:
     """Train ``kind`` for every configured object; finished runs (done.json) trained with the same settings
     and data are skipped, others are refused (:func:`check_run_matches`) unless ``restart`` clears them
-    first. ``tc`` overrides the section's settings; ``pvnet_runs`` is where the frozen PVNets are (default
-    ``runs``)."""
-    pv, inn, _ = load_sections(cfg, where)
-    tc = tc or (pv if kind == "pvnet" else inn)
+    first. ``tc`` overrides the section's settings (of ``sections``, parsed from ``cfg`` when None);
+    ``pvnet_runs`` is where the frozen PVNets are (default ``runs``)."""
+    if tc is None:
+        sections = sections or load_sections(cfg, where)
+        tc = sections.pvnet if kind == "pvnet" else sections.innov
     pvnet_runs = pvnet_runs or runs
     out = {}
     rank0 = int(os.environ.get("RANK", "0")) == 0
@@ -117,9 +123,8 @@ def clear_run(rdir: Path) -> None:
 
 def check_run_matches(rdir: Path, tc, data: Path, pvnet_ckpt: Path | None = None) -> None:
     """Refuse a finished run whose settings or data differ from ``tc`` and ``data`` (the keys that change the
-    model: everything but :data:`innovcnn.train.RUN_NEUTRAL_KEYS`), or, with ``pvnet_ckpt``, that was trained
+    model: everything but :data:`innovcnn.checkpoints.RUN_NEUTRAL_KEYS`), or, with ``pvnet_ckpt``, that was trained
     on another PVNet than that checkpoint holds now (an Innovation run), naming the keys and the way out."""
-    from .checkpoints import config_differences, data_digest, file_digest
     cfg_file = rdir / "config.yaml"
     try:
         rec = yaml.safe_load(cfg_file.read_text())
@@ -143,27 +148,25 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
                    pvnet: str | None = None, innov: str | None = None, device: str | None = None,
                    where: str = "<pipeline>", with_innov: bool = True, progress: bool = True,
                    extra_settings: dict | None = None, bop_results: str | Path | None = None,
-                   bop_dataset: str | None = None) -> dict:
-    """Evaluate every configured object and write the report. ``pvnet``/``innov`` override the checkpoint
-    (a file, for one object, or a runs folder). ``bop_results``: a folder for the BOP19 CSVs of PVNet
-    (``pvnet_DATASET-SPLIT.csv``) and PVNet + Innovation (``pvnet-innov_...``); DATASET defaults to the
-    data folder's name."""
+                   bop_dataset: str | None = None, sections: Sections | None = None) -> dict:
+    """Evaluate every configured object and write the report, with the ``evaluate`` section of ``sections``
+    (parsed from ``cfg`` when None). ``pvnet``/``innov`` override the checkpoint (a file, for one object, or a
+    runs folder). ``bop_results``: a folder for the BOP19 CSVs of PVNet (``pvnet_DATASET-SPLIT.csv``) and
+    PVNet + Innovation (``pvnet-innov_...``); DATASET defaults to the data folder's name."""
     from .config import min_visib
     from .evaluate import evaluate_object
     from .report import write_report
-    pv, inn, ev = load_sections(cfg, where)
-    if ev.test_targets:
-        ev.test_targets = str(resolve_path(cfg, ev.test_targets))
+    pv, inn, ev = sections or load_sections(cfg, where)
     train_data = data
     if ev.data is not None:                    # a real test set, not the generated one
         data = Path(ev.data["root"])
         if not data.is_dir():
-            raise TrainError(f"{where}: evaluate.data.root {data}: dataset folder not found")
+            raise EvaluationError(f"{where}: evaluate.data.root {data}: dataset folder not found")
     report_dir = Path(report_dir) if report_dir else runs / "report"
     for folder, what in ((report_dir, "the report folder"), (bop_results, "--bop-results")):
         _output_folder(folder, what)           # before the work, not after it
     results, made_from = [], {}
-    ids = object_ids(cfg, ev.objects)
+    ids = object_ids(cfg, ev.objects, EvaluationError)
 
     def ckpt(override, kind, oid):
         if override is None:
@@ -172,18 +175,18 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
         if p.is_dir():
             return run_dir(p, kind, oid) / "checkpoint.pt"
         if len(ids) > 1:
-            raise TrainError(f"--{kind} {p}: a single checkpoint file needs one object (set evaluate.objects)")
+            raise EvaluationError(f"--{kind} {p}: a single checkpoint file needs one object (set evaluate.objects)")
         return p
 
     t0 = time.perf_counter()
     for oid in ids:
         pp = ckpt(pvnet, "pvnet", oid)
         if not pp.is_file():
-            raise TrainError(f"{pp}: checkpoint not found (train PVNet first: innovcnn train ... --model pvnet)")
+            raise EvaluationError(f"{pp}: checkpoint not found (train PVNet first: innovcnn train ... --model pvnet)")
         ip = ckpt(innov, "innov", oid) if with_innov else None
         if ip is not None and not ip.is_file():
             if innov is not None:
-                raise TrainError(f"{ip}: Innovation CNN checkpoint not found")
+                raise EvaluationError(f"{ip}: Innovation CNN checkpoint not found")
             log.warning("object %d: no Innovation CNN checkpoint (%s); evaluating PVNet alone", oid, ip)
             ip = None
         res = evaluate_object(data, oid, pp, ev, innov_ckpt=ip, device=device,
@@ -224,9 +227,9 @@ def _output_folder(folder: str | Path | None, what: str) -> None:
     try:
         Path(folder).mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise TrainError(f"{what} {folder}: cannot be a folder ({exc.strerror or exc})") from None
+        raise EvaluationError(f"{what} {folder}: cannot be a folder ({exc.strerror or exc})") from None
     if not Path(folder).is_dir():
-        raise TrainError(f"{what} {folder}: not a folder")
+        raise EvaluationError(f"{what} {folder}: not a folder")
 
 
 def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<pipeline>",
@@ -237,7 +240,7 @@ def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<p
     final model). Writes ``RUNS/report/ablation.{md,json}``."""
     from datagen.config import ConfigError, from_dict
 
-    from .config import InnovTrainConfig
+    from .config import InnovTrainConfig, check_training
     from .evaluate import evaluate_object
     from .report import ablation_markdown, summarize
     if not cfg.ablation:
@@ -254,13 +257,16 @@ def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<p
                               f"or '.' (it names a folder under the runs folder)")
         if not isinstance(over, dict):
             raise ConfigError(f"{where}: 'ablation.{name}' must be a mapping of innov keys")
-    for name, over in variants.items():
-        tc = from_dict(InnovTrainConfig, {**cfg.innov, **over}, where, prefix=f"ablation.{name}.")
+    tcs = {"pipeline": inn}
+    for name, over in cfg.ablation.items():     # parsed and checked as the innov section is, before any training
+        tcs[name] = from_dict(InnovTrainConfig, {**cfg.innov, **over}, where, prefix=f"ablation.{name}.")
+        check_training(tcs[name], f"ablation.{name}", cfg.base_dir, where)
+    for name, tc in tcs.items():
         vruns = runs if name == "pipeline" else runs / "ablation" / name
         train_stage(cfg, "innov", data, vruns, device=device, where=where, progress=progress, tc=tc,
                     pvnet_runs=runs)
         adds = []
-        for oid in object_ids(cfg, ev.objects):
+        for oid in object_ids(cfg, ev.objects, EvaluationError):
             res = evaluate_object(data, oid, run_dir(runs, "pvnet", oid) / "checkpoint.pt", ev,
                                   innov_ckpt=run_dir(vruns, "innov", oid) / "checkpoint.pt", device=device,
                                   progress=progress)
@@ -292,8 +298,8 @@ def _ddp_wait_group(device: str):
     import torch.distributed as dist
 
     from .checkpoints import resolve_device
-    from .loader import _distributed
-    rank, _, _ = _distributed(resolve_device(device))
+    from .loader import init_distributed
+    rank, _, _ = init_distributed(resolve_device(device))
     return rank, dist.new_group(backend="gloo", timeout=timedelta(hours=48))
 
 
@@ -304,7 +310,8 @@ def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, pro
 
     from .budget import recorded_unit
     from .checkpoints import resolve_device
-    pv, _, _ = load_sections(cfg, where)            # fail on a bad section before hours of generation
+    sections = load_sections(cfg, where)            # fail on a bad section before hours of generation
+    pv = sections.pvnet
     data = Path(cfg.output)
     runs = runs_root(cfg)
     t0 = time.perf_counter()
@@ -318,16 +325,16 @@ def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, pro
         import torch.distributed as dist
         dist.barrier(group=wait)
     t = time.perf_counter()
-    train_stage(cfg, "pvnet", data, runs, device=device, where=where, progress=progress)
+    train_stage(cfg, "pvnet", data, runs, device=device, where=where, progress=progress, sections=sections)
     timings["train_pvnet_s"] = round(time.perf_counter() - t, 1)
     t = time.perf_counter()
-    train_stage(cfg, "innov", data, runs, device=device, where=where, progress=progress)
+    train_stage(cfg, "innov", data, runs, device=device, where=where, progress=progress, sections=sections)
     timings["train_innov_s"] = round(time.perf_counter() - t, 1)
     if rank != 0:                                   # evaluation and the report are rank 0's
         return {"report": None, "timings": timings, "summaries": [], "rank": rank}
     t = time.perf_counter()
     rep = evaluate_stage(cfg, data, runs, device=device, where=where, progress=progress,
-                         extra_settings={"timings": timings})
+                         extra_settings={"timings": timings}, sections=sections)
     timings["evaluate_s"] = round(time.perf_counter() - t, 1)
     timings["total_s"] = round(time.perf_counter() - t0, 1)
     if unit:

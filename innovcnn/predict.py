@@ -3,10 +3,11 @@
 ``Predictor(data_root, runs, objects)`` loads, per object, the PVNet (and the Innovation CNN) of a runs folder
 and the object's model (``models/``, ``keypoints.json``) from the dataset the models were trained on. Calling
 it on an (H, W, 3) uint8 RGB image with its camera K (3, 3) returns one estimate per object: the image is
-brought to the networks' input size by the extent-preserving resize (K follows as ``A @ K``), PVNet runs (with
-its zoomed second pass when trained for it), voting and PnP give X(0)'s pose, and the Innovation CNN refines
-the field (Algorithm 1) unless ``refine=False``. Images read from files go through the evaluation's own
-decoding (:meth:`Predictor.predict_file`), so a test image gives the pose ``innovcnn evaluate`` gives.
+brought to the networks' input size by the extent-preserving resize (K follows as ``A @ K``), then the
+evaluation's own inference chain (:class:`innovcnn.inference.Inference`) runs: PVNet (with its zoomed second pass
+when trained for it), the Innovation CNN's refinement of the field (Algorithm 1) unless ``refine=False``, voting
+and PnP. Images read from files go through the evaluation's own decoding (:meth:`Predictor.predict_file`), so a
+test image gives the pose ``innovcnn evaluate`` gives.
 
 :func:`predict_images` (``innovcnn predict``) writes a folder's ``predictions.jsonl``, ``predictions_bop19.csv``
 and ``overlays/`` as one set: everything is written into a temporary folder inside it first, then the previous
@@ -34,9 +35,9 @@ from .bop_results import format_bop19_csv
 from .checkpoints import run_dir
 from .config import EvaluateConfig
 from .data import DatasetError, jpeg_reduction, normalize_image, read_image
-from .evaluate import EvaluationError, load_models, load_object_model, pose_from_field, pvnet_passes, voting_generator
-from .fields import normalize_field
-from .refine import network_innovation, refine
+from .errors import EvaluationError
+from .evaluate import load_object_model
+from .inference import Inference, load_models
 from .report import encode_png, write_file
 
 log = logging.getLogger(__name__)
@@ -124,7 +125,7 @@ class Predictor:
     def __init__(self, data_root, runs, objects, ev: EvaluateConfig | None = None, refine: bool = True,
                  device: str | None = None):
         self.ev = ev or EvaluateConfig()
-        self.models, self.objects = {}, {}
+        self.models, self.objects, self.chains = {}, {}, {}
         self._cameras_seen: set = set()
         for oid in objects:
             pv = run_dir(runs, "pvnet", oid) / "checkpoint.pt"
@@ -135,6 +136,7 @@ class Predictor:
             if refine and not inn.is_file():
                 log.warning("object %d: no Innovation CNN checkpoint (%s): PVNet's pose only", oid, inn)
             self.objects[oid] = load_object_model(data_root, oid, kpts_3d=self.models[oid].kpts_3d)
+            self.chains[oid] = Inference(self.models[oid], self.ev, self.objects[oid].kpts_3d)
 
     @torch.no_grad()
     def __call__(self, image: np.ndarray, K: np.ndarray, objects=None, first_pass: np.ndarray | None = None,
@@ -156,17 +158,8 @@ class Predictor:
             A1 = resize_affine(image.shape[:2], m.out_hw)
             x = first_pass if first_pass is not None else warp_image(image, A1, m.out_hw)
             img = torch.from_numpy(normalize_image(x))[None].to(m.device)
-            img, o, pmask, (A2,), _ = pvnet_passes(m, img, [A1], lambda: [image])
-            K_out = A2 @ K
-            X = normalize_field(o["vertex"]) * pmask.unsqueeze(1)
-            stage = 0
-            if m.innov is not None:
-                rr = refine(X, pmask, network_innovation(m.innov, m.precision.input(img), m.precision),
-                            alpha=self.ev.alpha, t_max=self.ev.t_max, tol=self.ev.tol)
-                X, stage = rr.X, self.ev.t_max
-            (p,) = pose_from_field(pmask, X, obj.kpts_3d, [K_out], self.ev,
-                                   voting_generator(m.device, self.ev.seed, seed_index, stage))
-            kp = transform_points(np.linalg.inv(A2), p["kpts_2d"])
+            passed, (p,), _ = self.chains[oid](img, [A1], lambda: [image], [K], first=seed_index)
+            kp = transform_points(np.linalg.inv(passed.affines[0]), p["kpts_2d"])
             n_in = int(np.isfinite(p["kpts_2d"]).all(axis=1).sum())
             out.append({"obj_id": int(oid), "R": p["R"], "t": p["t"], "reason": p["reason"],
                         "score": n_in / len(obj.kpts_3d), "inliers": n_in, "kpts_2d": kp,

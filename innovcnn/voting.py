@@ -1,7 +1,7 @@
 """RANSAC voting for 2D keypoints from a unit vector field (PVNet), in plain torch.
 
-Convention (DESIGN.md): pixel p = (x = column, y = row), pixel centres at integer coordinates; for a pixel
-inside the mask the field holds the unit vector (k - p) / ||k - p|| towards keypoint k, channels
+Convention (docs/design.md, "Vector-field targets"): pixel p = (x = column, y = row) centred at integer
+coordinates; inside the mask the field holds the unit vector (k - p) / ||k - p|| towards keypoint k, channels
 [k0x, k0y, k1x, k1y, ...]. Keypoints come back in the same pixel coordinates and may lie outside the image.
 
 Algorithm, per (image, keypoint), batched over both:

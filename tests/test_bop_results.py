@@ -8,11 +8,11 @@ import pytest
 import yaml
 from bop_fixture import write_tiny_bop
 
-from innovcnn import metrics as M
 from innovcnn.bop_results import BopResultsError, read_bop19_csv, result_name, write_bop19_csv
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.config import PVNetTrainConfig
 from innovcnn.evaluate import load_object_model
+from innovcnn.metrics import add, add_correct
 from innovcnn.train import train
 
 
@@ -43,9 +43,9 @@ def test_round_trip_and_known_add(tmp_path):
         assert np.array_equal(np.asarray(a["t"], np.float64), b["t"])
         assert (b["scene_id"], b["im_id"], b["obj_id"], b["score"], b["time"]) == \
             (a["scene_id"], a["im_id"], a["obj_id"], a["score"], a["time"])
-    add = M.add(back[0]["R"], back[0]["t"], R_gt, t_gt, obj.pts)
-    assert add == pytest.approx(0.05 * obj.diameter, rel=1e-9)            # a pure translation: ADD = |shift|
-    assert M.add_correct(add, obj.diameter)
+    err = add(back[0]["R"], back[0]["t"], R_gt, t_gt, obj.pts)
+    assert err == pytest.approx(0.05 * obj.diameter, rel=1e-9)            # a pure translation: ADD = |shift|
+    assert add_correct(err, obj.diameter)
 
 
 def test_bad_csv_is_one_line(tmp_path):

@@ -17,14 +17,19 @@ import scipy.sparse
 import scipy.sparse.linalg
 import trimesh
 
-from datagen import bop, compose, context, writer
+from datagen import bop, context, writer
 from datagen.backgrounds import ProceduralBackgrounds
-from datagen.compose import BLEND_MODES, ComposeError, SourcePool, check_fuse_config, fuse, fused_frame
+from datagen.blend import POISSON_MARGIN, poisson_blend
+from datagen.compose import fuse, fused_frame
 from datagen.config import LINEMOD_K, ConfigError, FuseConfig, PipelineConfig, from_dict
 from datagen.frame import Frame, Instance
-from datagen.generate import generate, image_rng
+from datagen.fusion_source import ComposeError, SourcePool, get_pool
+from datagen.generate import generate
 from datagen.geometry import bbox_obj, project_points
+from datagen.placement import place_cutout
 from datagen.poses import random_rotation_within
+from datagen.shards import image_rng
+from datagen.validation import BLEND_MODES, check_fuse_config
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = sorted((ROOT / "assets" / "objects").glob("demo_0*.obj"))[:3]
@@ -155,18 +160,12 @@ def test_bad_fuse_settings_name_the_key(field, value, key):
         check_fuse_config(FuseConfig(**{field: value}))
 
 
-def test_unknown_blending_mode_fails_at_pool_creation(base):
-    ctx, _ = base
-    with pytest.raises(ConfigError, match="valid modes: none, gaussian, box, motion, poisson"):
-        fused_frame(_with(ctx, blending=["none", "feather"]), image_rng(0, 0, "train_fuse", 0))
-
-
 # ----------------------------------------------------------------------------------------------- pool
 
 
 def test_pool_keeps_whole_untruncated_instances_only(base, tmp_path):
     ctx, split = base
-    pool = compose.get_pool(ctx)
+    pool = get_pool(ctx)
     ims = _standard_images()
     # objects 1..3: the two whole ones each; not the truncated object 2 (image 6), not the 0.6-visible one
     assert {o: [(s.im_id, s.inst) for s in v] for o, v in pool.sources.items()} == {
@@ -181,10 +180,10 @@ def test_pool_keeps_whole_untruncated_instances_only(base, tmp_path):
         [[(s.im_id, s.inst) for s in v] for v in pool.sources.values()]
     assert pool2.distractors[0].visib_fract == 1.0
     # source_objects restricts the annotated objects; the others are neither annotated nor distractors
-    p3 = compose.get_pool(_with(ctx, source_objects=[2]))
+    p3 = get_pool(_with(ctx, source_objects=[2]))
     assert p3.objects == [2] and [s.obj_id for s in p3.distractors] == [9]
     with pytest.raises(ComposeError, match=r"source_objects.*\[7\] are not in the pipeline"):
-        compose.get_pool(_with(ctx, source_objects=[2, 7]))
+        get_pool(_with(ctx, source_objects=[2, 7]))
 
 
 def test_missing_source_split_is_named(base, tmp_path):
@@ -201,10 +200,10 @@ def test_no_instance_above_threshold(base, tmp_path):
     split = _write_split(tmp_path / "occl" / "train",
                          [[(o, *_pose(rng, 320, 240, 900.0), 50, 0.7)] for o in (1, 2, 3)])  # visib 0.75
     with pytest.raises(ComposeError) as e:
-        compose.get_pool(_with(ctx, source=str(split), source_min_visib_fract=0.95))
+        get_pool(_with(ctx, source=str(split), source_min_visib_fract=0.95))
     msg = str(e.value)
     assert str(split) in msg and "0.95" in msg and "[1, 2, 3]" in msg
-    assert len(compose.get_pool(_with(ctx, source=str(split), source_min_visib_fract=0.7))) == 3
+    assert len(get_pool(_with(ctx, source=str(split), source_min_visib_fract=0.7))) == 3
 
 
 def test_distractors_need_foreign_objects(base, tmp_path):
@@ -213,7 +212,7 @@ def test_distractors_need_foreign_objects(base, tmp_path):
     split = _write_split(tmp_path / "nodis" / "train",
                          [[(o, *_pose(rng, 320, 240, 900.0), 50, 1.0)] for o in (1, 2, 3)])
     with pytest.raises(ComposeError, match="distractors"):
-        compose.get_pool(_with(ctx, source=str(split), distractors=2))
+        get_pool(_with(ctx, source=str(split), distractors=2))
 
 
 def test_incomplete_rendered_split_is_refused(base, tmp_path):
@@ -224,9 +223,9 @@ def test_incomplete_rendered_split_is_refused(base, tmp_path):
     c = _with(ctx, source="train_render")
     c.cfg.output = str(tmp_path / "ds")
     with pytest.raises(ComposeError, match="incomplete.*1 has 1 of 20 images"):
-        compose.get_pool(c)
+        get_pool(c)
     with pytest.raises(ComposeError, match="elsewhere"):                # the root passed in wins
-        compose.get_pool(c, tmp_path / "elsewhere")
+        get_pool(c, tmp_path / "elsewhere")
 
 
 # ------------------------------------------------------------------------------------------- geometry
@@ -236,14 +235,14 @@ def test_homography_and_new_pose_are_exact(base):
     """H maps every source projection of a model point onto its projection with the new pose and K_out;
     the origin lands on the target pixel; nothing is scaled (|t| is kept)."""
     ctx, _ = base
-    pool = compose.get_pool(ctx)
+    pool = get_pool(ctx)
     rng = np.random.default_rng(6)
     pts = rng.uniform(-80, 80, (50, 3))
     for src in [s for v in pool.sources.values() for s in v]:
         cut = pool.cutout(src)
         for _ in range(5):
             uv = rng.uniform([0, 0], [640, 480])
-            p = compose.place_cutout(src, cut, K_LM, 640, 480, uv, rng.uniform(-np.pi, np.pi))
+            p = place_cutout(src, cut, K_LM, 640, 480, uv, rng.uniform(-np.pi, np.pi))
             if p is None:
                 continue
             assert np.allclose(p.R @ p.R.T, np.eye(3), atol=1e-12) and np.linalg.det(p.R) > 0
@@ -260,17 +259,17 @@ def test_homography_and_new_pose_are_exact(base):
 
 def test_identity_move_reproduces_the_mask_and_corner_move_truncates(base):
     ctx, _ = base
-    pool = compose.get_pool(ctx)
+    pool = get_pool(ctx)
     src = pool.sources[1][0]
     cut = pool.cutout(src)
     m_src = cv2.imread(str(src.mask_visib), cv2.IMREAD_GRAYSCALE) > 127
     uv0 = (src.K @ src.t_m2c)[:2] / src.t_m2c[2]
-    p = compose.place_cutout(src, cut, src.K, 640, 480, uv0, 0.0)
+    p = place_cutout(src, cut, src.K, 640, 480, uv0, 0.0)
     full = np.zeros((480, 640), bool)
     full[p.y0:p.y0 + p.mask.shape[0], p.x0:p.x0 + p.mask.shape[1]] = p.mask
     assert np.array_equal(full, m_src) and p.truncation == 0.0
     # the disc's centre on the image corner: about three quarters of it fall outside
-    p = compose.place_cutout(src, cut, src.K, 640, 480, (0.0, 0.0), 0.3)
+    p = place_cutout(src, cut, src.K, 640, 480, (0.0, 0.0), 0.3)
     assert p.x0 == 0 and p.y0 == 0 and abs(p.truncation - 0.75) < 0.03
     assert p.n_in == int(p.mask.sum()) < p.n_total
 
@@ -279,7 +278,7 @@ def test_identity_move_reproduces_the_mask_and_corner_move_truncates(base):
 
 
 def _poisson_reference(src, dst, mask):
-    """Direct sparse solve of the discrete equations of compose.poisson_blend, pixel by pixel."""
+    """Direct sparse solve of the discrete equations of poisson_blend, pixel by pixel."""
     h, w = mask.shape
     idx = -np.ones((h, w), int)
     inner = [(i, j) for i in range(1, h - 1) for j in range(1, w - 1)]
@@ -311,11 +310,11 @@ def test_poisson_blend_matches_a_direct_solve():
     dst = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
     mask = _disc(10, 8, 6, (h, w))
     mask[3, 15:19] = True
-    f = compose.poisson_blend(src, dst, mask)
+    f = poisson_blend(src, dst, mask)
     assert f.dtype == np.float32 and f.shape == (h, w, 3)
     assert np.abs(f - _poisson_reference(src, dst, mask)).max() < 1e-2
     # a source that differs from the destination by a constant comes out as the destination
-    assert np.allclose(compose.poisson_blend(dst.astype(np.float32) + 37.0, dst, mask), dst, atol=1e-3)
+    assert np.allclose(poisson_blend(dst.astype(np.float32) + 37.0, dst, mask), dst, atol=1e-3)
 
 
 def _union_after(placements, k, shape=(480, 640)):
@@ -373,9 +372,9 @@ def test_poisson_falls_back_to_gaussian_at_the_border(base):
     for i in range(20):
         fi = fuse(c, image_rng(1, 0, "train_fuse", i))
         for p, m in zip(fi.placements, fi.modes):
-            touches = p.x0 < compose.POISSON_MARGIN or p.y0 < compose.POISSON_MARGIN or \
-                p.x0 + p.mask.shape[1] > 640 - compose.POISSON_MARGIN or \
-                p.y0 + p.mask.shape[0] > 480 - compose.POISSON_MARGIN
+            touches = p.x0 < POISSON_MARGIN or p.y0 < POISSON_MARGIN or \
+                p.x0 + p.mask.shape[1] > 640 - POISSON_MARGIN or \
+                p.y0 + p.mask.shape[0] > 480 - POISSON_MARGIN
             if p.truncation > 0:
                 assert m == "gaussian"
                 seen = True
@@ -582,7 +581,7 @@ def test_real_bop_split_as_source(fused_dataset, tmp_path):
                                                                    distractors=1))
     ctx = context.build_context(cfg)
     _render_real_split(ctx, split, distractor)
-    pool = compose.get_pool(ctx)
+    pool = get_pool(ctx)
     assert sorted(pool.sources) == [1, 2, 3] and {s.obj_id for s in pool.distractors} == {4}
     assert all(np.allclose(s.K, K_REAL) for v in pool.sources.values() for s in v)
     scene = tmp_path / "fused" / "000000"

@@ -1,5 +1,5 @@
 """innovcnn.data.PoseDataset on tiny synthetic BOP datasets (tests/bop_fixture.py), and the vector-field
-target (datagen.targets) against a plain loop."""
+target (innovcnn.fields) against a plain loop."""
 
 import json
 import math
@@ -14,9 +14,9 @@ import torch
 from bop_fixture import LINEMOD_K, write_tiny_bop
 from torch.utils.data import DataLoader
 
-from datagen.targets import vector_field
 from innovcnn.augment import AugmentConfig
-from innovcnn.data import IMAGENET_MEAN, IMAGENET_STD, DatasetError, PoseDataset, batch_vector_field
+from innovcnn.data import IMAGENET_MEAN, IMAGENET_STD, DatasetError, PoseDataset
+from innovcnn.fields import vector_field, vector_field_torch
 
 GEOM_ONLY = dict(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0, blur_prob=0.0)
 QUARTER = np.array([[0.25, 0, -0.375], [0, 0.25, -0.375]])
@@ -69,12 +69,12 @@ def test_vector_field_matches_plain_loop():
     assert (got[:, ~mask] == 0).all() and (got[0:2, 3, 4] == 0).all()
 
 
-def test_batch_vector_field_matches_datagen(bop):
+def test_batch_vector_field_matches_the_per_sample_field(bop):
     rng = np.random.default_rng(1)
     mask = rng.random((2, 7, 9)) > 0.4
     mask[0, 3, 4] = True
     kpts = np.array([[[4.0, 3.0], [-5.5, 2.25], [8.3, 11.7]], [[0.5, 0.5], [1e4, -3e3], [6.0, 1.0]]])
-    got = batch_vector_field(torch.from_numpy(mask), torch.from_numpy(kpts))
+    got = vector_field_torch(torch.from_numpy(mask), torch.from_numpy(kpts))
     assert got.shape == (2, 6, 7, 9) and got.dtype == torch.float32
     for b in range(2):
         np.testing.assert_allclose(got[b].numpy(), vector_field(mask[b], kpts[b]), atol=1e-6)
@@ -84,7 +84,7 @@ def test_batch_vector_field_matches_datagen(bop):
     batch = [ds[i] for i in (1, 8)]
     lean_batch = [lean[i] for i in (1, 8)]
     assert "vertex" not in lean_batch[0]
-    field = batch_vector_field(torch.stack([b["mask"] for b in lean_batch]),
+    field = vector_field_torch(torch.stack([b["mask"] for b in lean_batch]),
                                torch.stack([b["kpts_2d"] for b in lean_batch]))
     # (kpts_2d is float32 in the sample: pixels next to a keypoint differ by ~1e-5 in direction)
     torch.testing.assert_close(field, torch.stack([b["vertex"] for b in batch]), rtol=0, atol=2e-4)

@@ -12,8 +12,9 @@ import torch
 import yaml
 from bop_fixture import write_tiny_bop
 
-from innovcnn import train as T
-from innovcnn.train import load_checkpoint
+from innovcnn import loader as L
+from innovcnn.checkpoints import load_checkpoint
+from innovcnn.errors import TrainError
 
 TORCHRUN = shutil.which("torchrun", path=str(Path(sys.executable).parent))
 
@@ -70,9 +71,9 @@ def test_the_global_batch_rule(ddp_data, tmp_path, rule, steps, lr):
 def test_global_batch_must_divide_over_the_ranks():
     from innovcnn.config import PVNetTrainConfig
     tc = PVNetTrainConfig(batch_size=6)
-    assert T.ddp_batch_rule(tc, 1) == (6, 1.0) and T.ddp_batch_rule(tc, 2) == (3, 1.0)
-    with pytest.raises(T.TrainError, match="multiple of the 4 ranks"):
-        T.ddp_batch_rule(tc, 4)
+    assert L.ddp_batch_rule(tc, 1) == (6, 1.0) and L.ddp_batch_rule(tc, 2) == (3, 1.0)
+    with pytest.raises(TrainError, match="multiple of the 4 ranks"):
+        L.ddp_batch_rule(tc, 4)
 
 
 def test_run_under_torchrun_generates_on_rank_0_only(tmp_path):
@@ -97,17 +98,17 @@ def test_run_under_torchrun_generates_on_rank_0_only(tmp_path):
 
 def test_equal_shards():
     for n, world, batch in ((31, 2, 8), (1, 2, 8), (33, 4, 8), (64, 2, 8)):
-        per = [T._epoch_batches(n, batch, 0, 3, r, world) for r in range(world)]
+        per = [L.epoch_batches(n, batch, 0, 3, r, world) for r in range(world)]
         assert len({len(b) for b in per}) == 1, (n, world)
         assert len({tuple(len(x) for x in b) for b in per}) == 1
         seen = set(int(i) for b in per for x in b for i in x)
         assert seen <= set(range(n))
-    assert [list(b) for b in T._epoch_batches(10, 4, 0, 0, 0, 1)] == \
-        [list(b) for b in T._epoch_batches(10, 4, 0, 0, 0, 1)]
+    assert [list(b) for b in L.epoch_batches(10, 4, 0, 0, 0, 1)] == \
+        [list(b) for b in L.epoch_batches(10, 4, 0, 0, 0, 1)]
     # one process: the batches are those of the unpadded permutation
     import numpy as np
     perm = np.random.default_rng([0, 0, 7]).permutation(10)
-    assert [list(b) for b in T._epoch_batches(10, 4, 0, 0, 0, 1)] == [list(perm[:4]), list(perm[4:8])]
+    assert [list(b) for b in L.epoch_batches(10, 4, 0, 0, 0, 1)] == [list(perm[:4]), list(perm[4:8])]
 
 
 def test_a_crashing_rank_leaves_no_done_marker(ddp_data, tmp_path):
@@ -119,8 +120,8 @@ def test_a_crashing_rank_leaves_no_done_marker(ddp_data, tmp_path):
                      "    def boom(*a, **k):\n"
                      "        raise RuntimeError('rank 1 fails')\n"
                      "    L.pvnet_loss = boom\n"
-                     "    import innovcnn.train as T\n"
-                     "    T.pvnet_loss = boom\n")
+                     "    import innovcnn.steps as S\n"
+                     "    S.pvnet_loss = boom\n")
     import os
     r = _run(tmp_path, ddp_data, {"epochs": 2, "val_every": 0},
              extra_env={"PYTHONPATH": f"{tmp_path}:{os.environ.get('PYTHONPATH', '')}"}, timeout=180)
@@ -138,11 +139,11 @@ def test_cpu_device_takes_gloo_even_when_cuda_exists(monkeypatch):
     monkeypatch.setattr(torch.distributed, "is_initialized", lambda: False)
     monkeypatch.setattr(torch.distributed, "init_process_group", lambda backend: calls.setdefault("backend", backend))
     monkeypatch.setattr(torch.distributed, "get_rank", lambda: 1)
-    rank, world, dev = T._distributed(torch.device("cpu"))
+    rank, world, dev = L.init_distributed(torch.device("cpu"))
     assert (rank, world, dev.type) == (1, 2, "cpu")
     assert calls == {"backend": "gloo"}                        # no set_device
     calls.clear()
-    rank, world, dev = T._distributed(torch.device("cuda"))
+    rank, world, dev = L.init_distributed(torch.device("cuda"))
     assert dev == torch.device("cuda", 0)                      # LOCAL_RANK 1 on a 1-GPU view: ordinal 1 % 1
     assert calls == {"set_device": torch.device("cuda", 0), "backend": "nccl"}
 
@@ -150,9 +151,9 @@ def test_cpu_device_takes_gloo_even_when_cuda_exists(monkeypatch):
 def test_loader_workers_follow_the_cores_per_rank(monkeypatch):
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(16)))
     monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
-    assert T.loader_workers(3) == 3 and T.loader_workers(0) == 0
-    assert T.loader_workers(-1) == 15
+    assert L.loader_workers(3) == 3 and L.loader_workers(0) == 0
+    assert L.loader_workers(-1) == 15
     monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
-    assert T.loader_workers(-1) == 3
+    assert L.loader_workers(-1) == 3
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
-    assert T.loader_workers(-1) == 1
+    assert L.loader_workers(-1) == 1

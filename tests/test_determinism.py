@@ -20,6 +20,7 @@ from gen_fixture import small_pipeline
 from datagen import render
 from datagen.config import LINEMOD_K, load_pipeline
 from datagen.generate import generate
+from datagen.lighting import Light, Lighting
 from datagen.pyrender_ext import gl_classes
 
 pytestmark = pytest.mark.gl
@@ -44,9 +45,9 @@ def test_lights_are_bound_in_the_order_given(monkeypatch):
     rng = np.random.default_rng(3)
     try:
         for _ in range(20):
-            lights = [render.Light("point", 2e5, position=rng.normal(size=3) * 200 + [0, 0, 100]) for _ in range(2)]
-            lights += [render.Light("directional", 1.0, direction=rng.normal(size=3) + [0, 0, 2]) for _ in range(2)]
-            rend.render([(1, np.eye(3), np.array([0.0, 0.0, 500.0]))], K, render.Lighting(0.2, lights))
+            lights = [Light("point", 2e5, position=rng.normal(size=3) * 200 + [0, 0, 100]) for _ in range(2)]
+            lights += [Light("directional", 1.0, direction=rng.normal(size=3) + [0, 0, 2]) for _ in range(2)]
+            rend.render([(1, np.eye(3), np.array([0.0, 0.0, 500.0]))], K, Lighting(0.2, lights))
     finally:
         rend.close()
     assert len(seen) == 20 and all(order == [0, 1, 2, 3] for order in seen), seen
@@ -59,6 +60,7 @@ import hashlib
 import numpy as np
 import trimesh
 from datagen import render
+from datagen.lighting import Light, Lighting
 
 def frames_renderer():
     rend = render.Renderer(640, 480)
@@ -67,11 +69,11 @@ def frames_renderer():
 
 def lighting(seed, n_point=3, n_dir=3):
     rng = np.random.default_rng(seed)
-    lights = [render.Light("point", float(rng.uniform(1e5, 4e5)), position=rng.normal(size=3) * 300 + [0, 0, 100],
+    lights = [Light("point", float(rng.uniform(1e5, 4e5)), position=rng.normal(size=3) * 300 + [0, 0, 100],
                            color=rng.uniform(0.3, 1.0, 3)) for _ in range(n_point)]
-    lights += [render.Light("directional", float(rng.uniform(0.3, 1.5)), direction=rng.normal(size=3) + [0, 0, 2],
+    lights += [Light("directional", float(rng.uniform(0.3, 1.5)), direction=rng.normal(size=3) + [0, 0, 2],
                             color=rng.uniform(0.3, 1.0, 3)) for _ in range(n_dir)]
-    return render.Lighting(0.1, lights)
+    return Lighting(0.1, lights)
 
 def frame_hash(rend, lit):
     K = np.array([[572.4, 0.0, 319.5], [0.0, 573.6, 239.5], [0.0, 0.0, 1.0]])

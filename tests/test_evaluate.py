@@ -7,7 +7,8 @@ import torch
 from bop_fixture import write_tiny_bop
 
 from innovcnn.config import EvaluateConfig, InnovTrainConfig, PVNetTrainConfig
-from innovcnn.evaluate import evaluate_models, evaluate_object, load_models, scored_samples
+from innovcnn.evaluate import evaluate_models, evaluate_object, scored_samples
+from innovcnn.inference import load_models
 from innovcnn.report import write_report
 from innovcnn.train import train
 

@@ -11,7 +11,9 @@ import yaml
 from gen_fixture import OBJECTS, small_config, small_pipeline
 
 from datagen import bop
-from datagen.generate import GenerationError, generate, plan_shards
+from datagen.generate import generate
+from datagen.runlock import GenerationError
+from datagen.shards import plan_shards
 
 pytestmark = pytest.mark.gl
 

@@ -164,11 +164,11 @@ def test_read_only_output_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, 
 def test_every_datagen_error_derives_from_one_base_that_the_cli_catches(capsys):
     import importlib
 
-    from datagen.config import DatagenError
+    from datagen.errors import DatagenError
     names = {"backgrounds": "BackgroundError", "bop": "BopError", "cluster": "ClusterError",
-             "compose": "ComposeError", "config": "ConfigError", "export": "ExportError",
-             "generate": "GenerationError", "inspection": "InspectError", "keypoints": "KeypointError", "mesh": "MeshError",
-             "poses": "PoseSamplingError", "render": "RendererError"}
+             "fusion_source": "ComposeError", "config": "ConfigError", "export": "ExportError",
+             "runlock": "GenerationError", "inspection": "InspectError", "keypoints": "KeypointError", "mesh": "MeshError",
+             "poses": "PoseSamplingError", "gl": "RendererError"}
     for mod, name in names.items():
         cls = getattr(importlib.import_module(f"datagen.{mod}"), name)
         assert issubclass(cls, DatagenError), name

@@ -1,4 +1,5 @@
-"""FPS keypoints against a plain-loop reference of DESIGN.md's rule, on random, tied and real point sets."""
+"""FPS keypoints against a plain-loop reference of the rule of docs/design.md
+(Poses and keypoints), on random, tied and real point sets."""
 import json
 
 import numpy as np
@@ -8,7 +9,7 @@ from datagen.keypoints import bbox_center, farthest_point_sampling, keypoints_js
 
 
 def fps_reference(points, num):
-    """DESIGN.md's FPS, written as plainly as possible: lists and loops, no numpy vectorisation."""
+    """The FPS of docs/design.md, written as plainly as possible: lists and loops, no numpy vectorisation."""
     pts = [tuple(float(c) for c in p) for p in points]
     lo = [min(p[k] for p in pts) for k in range(3)]
     hi = [max(p[k] for p in pts) for k in range(3)]
@@ -53,7 +54,7 @@ def fps_reference_fast(points, num):
 
 
 def test_golden_rectangle_with_ties():
-    # centre (5, 2, 0); the four corners tie at first, then pairwise: DESIGN.md's lowest-index rule fixes the order
+    # centre (5, 2, 0); the four corners tie at first, then pairwise: the lowest-index rule fixes the order
     pts = np.array([[0, 0, 0], [10, 0, 0], [0, 4, 0], [10, 4, 0], [5, 2, 0]], float)
     got = farthest_point_sampling(pts, 4)
     np.testing.assert_array_equal(got, pts[[0, 1, 2, 3]])

@@ -33,6 +33,7 @@ import yaml
 from bop_fixture import write_tiny_bop
 
 import innovcnn.evaluate as evaluate_mod
+import innovcnn.inference as inference_mod
 from datagen.config import to_dict
 from innovcnn.bop_results import read_bop19_csv
 from innovcnn.checkpoints import save_checkpoint
@@ -109,7 +110,7 @@ def test_evaluate_writes_the_known_error_statistics(dataset, monkeypatch, tmp_pa
             out.append({"R": R, "t": t, "kpts_2d": kpts, "reason": None if R is not None else "pnp: 3 keypoints"})
         return out
 
-    monkeypatch.setattr(evaluate_mod, "pose_from_field", known_poses)
+    monkeypatch.setattr(inference_mod, "pose_from_field", known_poses)
     rep_dir, bop_dir = tmp_path / "rep", tmp_path / "bop"
     assert innovcnn_main(["-q", "evaluate", str(dataset["pipeline"]), "--runs", str(dataset["runs"]), "--no-innov",
                           "--out", str(rep_dir), "--bop-results", str(bop_dir)]) == 0

@@ -5,11 +5,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from datagen.targets import vector_field
+from innovcnn.data import IMAGENET_MEAN, IMAGENET_STD
+from innovcnn.fields import vector_field
 from innovcnn.losses import innovation_loss, pvnet_loss
 from innovcnn.nets.innovation import EstimateAutoencoder, InnovationCNN, InnovationEstimator, pixel_coordinates
 from innovcnn.nets.pvnet import PVNet
-from innovcnn.nets.resnet import IMAGENET_MEAN, IMAGENET_STD, ResNet18, load_torchvision_weights, normalize_image
+from innovcnn.nets.resnet import ResNet18, load_torchvision_weights
 
 # torchvision.models.resnet18().state_dict(), in order: (name, shape).
 TORCHVISION_RESNET18 = [
@@ -242,17 +243,6 @@ def test_forward_matches_functional_reference(dilated):
     torch.testing.assert_close(logits, ref["logits"], rtol=1e-4, atol=1e-5)
 
 
-def test_normalize_image_golden():
-    img = torch.stack([torch.full((2, 8, 8), v) for v in IMAGENET_MEAN], dim=1)
-    torch.testing.assert_close(normalize_image(img), torch.zeros_like(img))
-    out = normalize_image(torch.ones(1, 3, 8, 8, dtype=torch.float64))
-    expected = [(1 - m) / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD)]
-    assert out.dtype == torch.float64
-    np.testing.assert_allclose(out[0, :, 0, 0].numpy(), expected, rtol=1e-12)
-    with pytest.raises(ValueError, match="RGB"):
-        normalize_image(torch.ones(1, 4, 8, 8))
-
-
 # ------------------------------------------------------------------------------------- loading weights by path
 
 
@@ -428,7 +418,8 @@ def _toy_batch(B=2, H=64, W=80, K=9, seed=0):
         masks.append(m)
         fields.append(vector_field(m, kpts))
         imgs.append(img)
-    img = normalize_image(torch.tensor(np.stack(imgs), dtype=torch.float32))
+    img = (np.stack(imgs) - IMAGENET_MEAN[:, None, None]) / IMAGENET_STD[:, None, None]   # ImageNet normalisation
+    img = torch.tensor(img, dtype=torch.float32)
     return img, torch.tensor(np.stack(masks)), torch.tensor(np.stack(fields))
 
 

@@ -29,6 +29,7 @@ from raster_reference import project, rasterize
 
 import innovcnn.augment as augment_mod
 import innovcnn.evaluate as evaluate_mod
+import innovcnn.inference as inference_mod
 import innovcnn.predict as predict_mod
 from datagen.config import to_dict
 from innovcnn.bop_results import read_bop19_csv
@@ -154,10 +155,10 @@ def setup(tmp_path_factory):
 
 
 def _install(monkeypatch, truth, rotate_deg=0.0):
-    for mod in (augment_mod, evaluate_mod, predict_mod):
+    for mod in (augment_mod, inference_mod, predict_mod):
         monkeypatch.setattr(mod, "warp_image", truth.recording(augment_mod.warp_image))
     nets = {"pvnet": OraclePVNet(truth, rotate_deg), "innov": OracleInnovation(truth)}
-    monkeypatch.setattr(evaluate_mod, "model_from_checkpoint", lambda obj, device: nets[obj["meta"]["kind"]])
+    monkeypatch.setattr(inference_mod, "model_from_checkpoint", lambda obj, device: nets[obj["meta"]["kind"]])
     return nets
 
 
@@ -283,13 +284,13 @@ def test_refinement_of_a_known_wrong_field_has_the_known_state_distances(setup, 
 def test_validation_with_an_oracle_pvnet_scores_every_pose(setup, monkeypatch):
     """Training's validation (the val figures of metrics.jsonl) through the evaluation's path, zoom included,
     with the oracle PVNet: every pose right, the field cosine 1 on the true mask, the mask IoU near 1."""
-    from innovcnn.train import validate
+    from innovcnn.steps import PVNetStep
     data = setup[0]
     truth = Truth(data, split="val")
     nets = _install(monkeypatch, truth)
     tc = PVNetTrainConfig(height=HW[0], width=HW[1], net_width=0.25, zoom=ZoomConfig(prob=0.5, fill=0.6),
                           batch_size=2, val_images=N_IMAGES)
-    res = validate("pvnet", nets["pvnet"], None, data, 1, tc, torch.device("cpu"))
+    res = PVNetStep(tc, NUM_KPTS, torch.device("cpu")).validate(nets["pvnet"], data, 1)
     assert res["images"] == N_IMAGES and _zoomed(truth) == N_IMAGES
     assert res["add_s"] == 100.0 and res["proj"] == 100.0
     assert res["auc"] > 1 - 1e-4 and res["median_add_d"] < 1e-4 and res["median_kpt_err"] < 1e-3

@@ -9,7 +9,8 @@ import yaml
 from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
 from datagen.config import load_pipeline
-from datagen.generate import GenerationError, generate
+from datagen.generate import generate
+from datagen.runlock import GenerationError
 
 pytestmark = pytest.mark.gl
 

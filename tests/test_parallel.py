@@ -25,8 +25,10 @@ from gen_fixture import small_pipeline
 from datagen import shards as shardmod
 from datagen import writer
 from datagen.cluster import DEFAULT_TIMEOUT_S, ENV_TIMEOUT, ClusterError, connect_timeout
-from datagen.config import LINEMOD_K, load_pipeline
-from datagen.generate import RUN_FILE, RUN_ONLY_KEYS, GenerationError, generate, plan_shards, run_shard
+from datagen.config import LINEMOD_K, OUTPUT_NEUTRAL_KEYS, load_pipeline
+from datagen.generate import generate
+from datagen.runlock import RUN_FILE, GenerationError
+from datagen.shards import plan_shards, run_shard
 
 pytestmark = pytest.mark.gl
 
@@ -78,7 +80,7 @@ def assert_same_dataset(ref: Path, other: Path) -> None:
     ya.pop("versions"), yb.pop("versions")
     a, b = flat(ya), flat(yb)
     differ = {k for k in set(a) | set(b) if a.get(k) != b.get(k)}
-    assert differ <= {f"config.{k}" for k in RUN_ONLY_KEYS}, differ
+    assert differ <= {f"config.{k}" for k in OUTPUT_NEUTRAL_KEYS}, differ
     assert_no_leftovers(other)
 
 

@@ -10,8 +10,8 @@ from bop_fixture import write_tiny_bop
 
 from datagen.config import load_pipeline
 from innovcnn.budget import write_unit
+from innovcnn.checkpoints import load_checkpoint
 from innovcnn.pipeline import ablation_stage, evaluate_stage, runs_root, train_stage
-from innovcnn.train import load_checkpoint
 
 TINY = {"epochs": 20, "max_steps": 2, "batch_size": 4, "height": 64, "width": 80, "net_width": 0.25,
         "num_workers": 0, "val_every": 1, "val_images": 4, "splits": ["train_render"], "log_every": 1}

@@ -53,9 +53,8 @@ def test_predict_gives_the_evaluation_poses(trained, refine):
         _, (e,) = pred.predict_file(info["rgb"], info["K"], seed_index=i)
         assert e["reason"] == r["reason"], i                # the same failure, e.g. "pnp: ... 7 keypoints"
         assert e["refined"] == refine
-        if e["R"] is not None:
-            np.testing.assert_allclose(e["R"], r["R"], atol=1e-6)
-            np.testing.assert_allclose(e["t"], r["t"], atol=1e-4)
+        if e["R"] is not None:            # one inference chain, the same cameras: the same bits
+            assert np.array_equal(e["R"], r["R"]) and np.array_equal(e["t"], r["t"]), i
         if e["reason"] is None or e["reason"].startswith("pnp"):
             compared += 1                                   # voting ran on a field and placed keypoints
     assert compared >= 1                                  # not vacuous

@@ -14,13 +14,14 @@ from bop_fixture import write_downloaded_bop, write_tiny_bop
 
 from datagen.bop import load_json
 from datagen.config import ConfigError, load_pipeline
+from innovcnn.checkpoints import load_checkpoint
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.config import PVNetTrainConfig, load_sections
 from innovcnn.data import PoseDataset
-from innovcnn.loader import _epoch_batches
+from innovcnn.loader import epoch_batches
 from innovcnn.selection import SelectionError, read_image_list, target_indices
 from innovcnn.sources import MixedDataset, parse_train_sources, training_sources
-from innovcnn.train import load_checkpoint, train
+from innovcnn.train import train
 
 SEED = 5
 
@@ -89,7 +90,7 @@ def test_sampling_follows_the_weights(datasets, tmp_path):
     ds, note = training_sources(datasets["gen"], 1, tc, tmp_path, write=False)
     assert isinstance(ds, MixedDataset) and len(ds) == 14
     assert ds.probabilities[:6].sum() == pytest.approx(0.25) and ds.probabilities[6:].sum() == pytest.approx(0.75)
-    drawn = np.concatenate([np.concatenate(_epoch_batches(len(ds), 7, 0, e, 0, 1, ds.probabilities))
+    drawn = np.concatenate([np.concatenate(epoch_batches(len(ds), 7, 0, e, 0, 1, ds.probabilities))
                             for e in range(400)])
     assert np.mean(drawn >= 6) == pytest.approx(0.75, abs=0.02)
     # a sample of the second source is that source's sample, with the shared keypoints projected

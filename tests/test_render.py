@@ -19,7 +19,8 @@ from scipy.spatial.transform import Rotation
 
 from datagen import render
 from datagen.config import LightingConfig, MaterialConfig
-from datagen.render import Light, Lighting, RendererError
+from datagen.gl import ENV_PLATFORM, RENDERERS, RendererError, available_backends, resolve_platform
+from datagen.lighting import Light, Lighting, kelvin_to_rgb, sample_lighting, sample_material
 
 pytestmark = pytest.mark.gl
 
@@ -59,7 +60,7 @@ def centroid(mask) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def renderer():
-    if "egl" not in render.available_backends():
+    if "egl" not in available_backends():
         pytest.skip("libEGL is not installed (apt-get install libegl1)")
     r = render.Renderer(W, H, platform="egl")
     r.add_object(1, blob_mesh())
@@ -234,8 +235,8 @@ def test_colour_is_lit_textured_and_responds_to_light_and_material(renderer, ape
     rng = np.random.default_rng(5)
     means = []
     for _ in range(8):
-        out = renderer.render([(5, R, t)], K_LM, lighting=render.sample_lighting(rng, LightingConfig(), t),
-                              materials=render.sample_material(rng, MaterialConfig()))
+        out = renderer.render([(5, R, t)], K_LM, lighting=sample_lighting(rng, LightingConfig(), t),
+                              materials=sample_material(rng, MaterialConfig()))
         means.append(out.color[mask].mean())
         assert np.array_equal(out.masks[0], mask)
     assert 15 < min(means) and max(means) < 230
@@ -272,19 +273,18 @@ def test_bad_input_gives_one_line_errors(renderer, monkeypatch):
     with pytest.raises(RendererError, match="unknown GL platform 'vulkan'.*egl, osmesa") as e:
         render.Renderer(64, 48, platform="vulkan")
     assert "\n" not in str(e.value)
-    monkeypatch.setenv(render.ENV_PLATFORM, "metal")
-    with pytest.raises(RendererError, match=f"'metal' \\(from {render.ENV_PLATFORM}\\)"):
-        render.resolve_platform()
-    monkeypatch.delenv(render.ENV_PLATFORM)
-    assert render.resolve_platform() == "egl"
+    monkeypatch.setenv(ENV_PLATFORM, "metal")
+    with pytest.raises(RendererError, match=f"'metal' \\(from {ENV_PLATFORM}\\)"):
+        resolve_platform()
+    monkeypatch.delenv(ENV_PLATFORM)
+    assert resolve_platform() == "egl"
     # a second platform in the same process is refused with the fix
     with pytest.raises(RendererError, match="already uses 'egl'.*DATAGEN_GL_PLATFORM=osmesa") as e:
         render.Renderer(64, 48, platform="osmesa")
     assert "\n" not in str(e.value)
     with pytest.raises(RendererError, match="object id 99 was not added"):
         renderer.render([(99, np.eye(3), [0, 0, 500])], K_LM)
-    with pytest.raises(RendererError, match="K must be"):
-        renderer.render([(1, np.eye(3), [0, 0, 500])], np.eye(2))
+    # K and the image size are checked once, when the pipeline loads (test_input_errors), not per frame
     with pytest.raises(RendererError, match="unknown material key 'shininess'"):
         renderer.render([(1, np.eye(3), [0, 0, 500])], K_LM, materials={"shininess": 1.0})
     with pytest.raises(RendererError, match="mesh must be a trimesh.Trimesh"):
@@ -296,6 +296,7 @@ _OSMESA_SCRIPT = r"""
 import json, sys
 import numpy as np, trimesh
 from datagen import render
+from datagen.gl import RENDERERS
 spec = json.load(open(sys.argv[1]))
 mesh = trimesh.load(spec["mesh"], process=False)
 r = render.Renderer(spec["w"], spec["h"], recreate_every=2)
@@ -306,7 +307,7 @@ for _ in range(5):   # crosses two context recreations
     out = r.render([(1, np.array(spec["R"]), np.array(spec["t"]))], np.array(spec["K"]))
     masks.append(out.masks[0]); colors.append(out.color)
 np.savez(spec["out"], masks=np.stack(masks), colors=np.stack(colors), depth=out.depth)
-print(render.RENDERERS[r.platform].default_recreate_every)
+print(RENDERERS[r.platform].default_recreate_every)
 r2 = render.get_renderer(spec["w"], spec["h"], recreate_every=0)
 r2.add_object(1, mesh)
 for _ in range(12):   # pyrender's own cache misses on OSMesa: one new shader program per pass
@@ -316,7 +317,7 @@ print("programs", len(r2._gl._program_cache._program_cache))
 
 
 def test_osmesa_in_subprocess_matches_egl(renderer, tmp_path):
-    if ctypes.util.find_library(render.RENDERERS["osmesa"].library) is None:
+    if ctypes.util.find_library(RENDERERS["osmesa"].library) is None:
         pytest.skip("libOSMesa is not installed (apt-get install libosmesa6)")
     mesh = blob_mesh()
     mesh.export(tmp_path / "blob.ply")
@@ -342,9 +343,9 @@ def test_osmesa_in_subprocess_matches_egl(renderer, tmp_path):
 
 
 def test_kelvin_to_rgb():
-    white = render.kelvin_to_rgb(6600.0)
+    white = kelvin_to_rgb(6600.0)
     assert np.allclose(white, 1.0, atol=0.05)
-    warm, cool = render.kelvin_to_rgb(3000.0), render.kelvin_to_rgb(9000.0)
+    warm, cool = kelvin_to_rgb(3000.0), kelvin_to_rgb(9000.0)
     assert warm[0] > warm[1] > warm[2]
     assert cool[2] > cool[1] > cool[0]
     lum = np.array([0.2126, 0.7152, 0.0722])
@@ -359,8 +360,8 @@ def test_sample_lighting_follows_config():
     axis = -t / np.linalg.norm(t)
     counts, kinds = set(), set()
     for seed in range(40):
-        a = render.sample_lighting(np.random.default_rng(seed), cfg, t)
-        b = render.sample_lighting(np.random.default_rng(seed), cfg, t)
+        a = sample_lighting(np.random.default_rng(seed), cfg, t)
+        b = sample_lighting(np.random.default_rng(seed), cfg, t)
         assert a.ambient == b.ambient and len(a.lights) == len(b.lights)       # seeded
         assert 0.2 <= a.ambient <= 0.4 and 1 <= len(a.lights) <= 4
         n = len(a.lights)
@@ -368,7 +369,7 @@ def test_sample_lighting_follows_config():
         for light in a.lights:
             kinds.add(light.kind)
             assert 4000.0 <= light.temperature_k <= 5000.0
-            np.testing.assert_allclose(light.color, render.kelvin_to_rgb(light.temperature_k))
+            np.testing.assert_allclose(light.color, kelvin_to_rgb(light.temperature_k))
             if light.kind == "directional":
                 assert light.direction @ axis <= 0                  # travels away from the camera side
                 assert 2.0 / n <= light.intensity <= 3.0 / n
@@ -379,29 +380,29 @@ def test_sample_lighting_follows_config():
                 assert offset @ axis >= 0                            # on the camera's side of the object
                 assert 4.0 / n <= light.intensity / r ** 2 <= 6.0 / n
     assert counts == {1, 2, 3, 4} and kinds == {"directional", "point"}
-    no_t = render.sample_lighting(np.random.default_rng(0), cfg)
+    no_t = sample_lighting(np.random.default_rng(0), cfg)
     assert all(light.kind == "directional" for light in no_t.lights)
     with pytest.raises(ValueError, match="render.lighting.num_lights"):
-        render.sample_lighting(np.random.default_rng(0), LightingConfig(num_lights=[3, 1]))
+        sample_lighting(np.random.default_rng(0), LightingConfig(num_lights=[3, 1]))
 
 
 def test_sample_material_follows_config():
     cfg = MaterialConfig(metallic=[0.0, 0.2], roughness=[0.4, 1.0], color_gain=[0.8, 1.2])
     rng = np.random.default_rng(0)
     for _ in range(50):
-        m = render.sample_material(rng, cfg)
+        m = sample_material(rng, cfg)
         assert set(m) == {"metallic", "roughness", "color_gain"}
         assert 0.0 <= m["metallic"] <= 0.2 and 0.4 <= m["roughness"] <= 1.0 and 0.8 <= m["color_gain"] <= 1.2
     with pytest.raises(ValueError, match="render.material.roughness"):
-        render.sample_material(rng, MaterialConfig(roughness=[0.5, 1.5]))
+        sample_material(rng, MaterialConfig(roughness=[0.5, 1.5]))
 
 
 def test_platform_that_cannot_start_gives_one_line_error(tmp_path):
     env = dict(os.environ, DATAGEN_GL_PLATFORM="egl", EGL_DEVICE_ID="99", PYTHONPATH=str(ROOT))
     env.pop("PYOPENGL_PLATFORM", None)
-    script = ("from datagen import render\n"
+    script = ("from datagen import render\nfrom datagen.gl import RendererError\n"
               "try:\n    render.Renderer(64, 48)\n"
-              "except render.RendererError as e:\n    print(repr(str(e)))\n")
+              "except RendererError as e:\n    print(repr(str(e)))\n")
     proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr[-2000:]
     message = ast.literal_eval(proc.stdout.strip().splitlines()[-1])

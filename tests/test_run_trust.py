@@ -15,7 +15,7 @@ import torch
 import yaml
 from bop_fixture import write_tiny_bop
 
-import innovcnn.train as train_mod
+import innovcnn.steps as steps_mod
 from innovcnn.checkpoints import file_digest, load_checkpoint
 from innovcnn.cli import main as innovcnn_main
 
@@ -83,13 +83,13 @@ def test_nan_pose_in_evaluated_data_names_the_file(setup, capsys):
 
 def test_non_finite_loss_stops_without_done_and_keeps_the_finite_checkpoint(setup, capsys, monkeypatch):
     data, runs, pipeline = setup
-    real, calls = train_mod.pvnet_loss, []
+    real, calls = steps_mod.pvnet_loss, []
 
     def nan_at_step_3(*a, **k):
         loss, parts = real(*a, **k)
         calls.append(1)
         return (loss * float("nan"), parts) if len(calls) == 3 else (loss, parts)
-    monkeypatch.setattr(train_mod, "pvnet_loss", nan_at_step_3)
+    monkeypatch.setattr(steps_mod, "pvnet_loss", nan_at_step_3)
     # caught at step 3's metrics line, and at the checkpoint of step 4 when no line is due
     for log_every, at in ((1, 3), (50, 4)):
         calls.clear()
@@ -159,20 +159,20 @@ def test_resumed_run_logs_every_step_once(setup, monkeypatch):
     data, runs, pipeline = setup
     assert _train(pipeline(), runs / "ref") == 0
     ref = [json.loads(x) for x in (runs / "ref" / PV / "metrics.jsonl").read_text().splitlines()]
-    real, calls = train_mod.pvnet_loss, []
+    real, calls = steps_mod.pvnet_loss, []
 
     def die_at_step_4(*a, **k):       # after step 3's line, past the checkpoint of step 2
         calls.append(1)
         if len(calls) == 4:
             raise KeyboardInterrupt
         return real(*a, **k)
-    monkeypatch.setattr(train_mod, "pvnet_loss", die_at_step_4)
+    monkeypatch.setattr(steps_mod, "pvnet_loss", die_at_step_4)
     assert _train(pipeline(), runs) != 0                             # the CLI's "interrupted"
     assert load_checkpoint(runs / PV / "checkpoint.pt")["meta"]["step"] == 2
     m = runs / PV / "metrics.jsonl"
     with open(m, "a") as fh:
         fh.write('{"epoch": 1, "step": 4, "lo')                     # a line cut by the kill
-    monkeypatch.setattr(train_mod, "pvnet_loss", real)
+    monkeypatch.setattr(steps_mod, "pvnet_loss", real)
     assert _train(pipeline(), runs, "pvnet", "--resume") == 0
     got = [json.loads(x) for x in m.read_text().splitlines()]
     key = [(r["step"], "loss" in r, "epoch_loss" in r) for r in got]

@@ -28,12 +28,13 @@ import torch
 from bop_fixture import LINEMOD_K, write_tiny_bop
 
 import innovcnn.evaluate as evaluate_mod
+import innovcnn.inference as inference_mod
 from datagen.config import to_dict
+from innovcnn.checkpoints import save_checkpoint
 from innovcnn.config import EvaluateConfig, PVNetTrainConfig
 from innovcnn.data import PoseDataset
 from innovcnn.nets.pvnet import PVNet
 from innovcnn.report import markdown_tables, summarize, write_report
-from innovcnn.train import save_checkpoint
 
 HW = (64, 80)               # network resolution; the source images are 480 x 640 (K 8 times larger)
 N_CASES = 6
@@ -103,7 +104,7 @@ def _evaluate_with_known_poses(data, ckpt, obj_id, monkeypatch):
             out.append({"R": R, "t": t, "kpts_2d": np.zeros((9, 2)), "reason": None})
         return out
 
-    monkeypatch.setattr(evaluate_mod, "pose_from_field", known_poses)
+    monkeypatch.setattr(inference_mod, "pose_from_field", known_poses)
     ev = EvaluateConfig(batch_size=4, overlays=0, device="cpu")
     res = evaluate_mod.evaluate_object(data, obj_id, ckpt, ev, progress=False)
     assert served == list(range(N_CASES)) and [r["index"] for r in res["pvnet"]] == served

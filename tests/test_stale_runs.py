@@ -6,9 +6,9 @@ import yaml
 from bop_fixture import write_tiny_bop
 
 from datagen.config import ConfigError, load_pipeline
+from innovcnn.checkpoints import load_checkpoint
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.pipeline import ablation_stage
-from innovcnn.train import load_checkpoint
 
 
 @pytest.fixture()
@@ -91,12 +91,10 @@ def test_section_value_errors_name_the_file_and_key(tmp_path, capsys):
 def test_one_error_base_class():
     from innovcnn.bop_results import BopResultsError
     from innovcnn.data import DatasetError
-    from innovcnn.errors import InnovcnnError
-    from innovcnn.evaluate import EvaluationError
+    from innovcnn.errors import EvaluationError, InnovcnnError, TrainError
     from innovcnn.metrics import UnitsError
     from innovcnn.nets.resnet import WeightsUnavailable
     from innovcnn.pnp import PnPError
-    from innovcnn.train import TrainError
     for cls in (BopResultsError, DatasetError, EvaluationError, UnitsError, WeightsUnavailable, PnPError, TrainError):
         assert issubclass(cls, InnovcnnError) and issubclass(cls, ValueError), cls
 

@@ -11,12 +11,13 @@ import pytest
 import torch
 from bop_fixture import write_tiny_bop
 
-import innovcnn.train as train_mod
+import innovcnn.steps as steps_mod
 from innovcnn.config import InnovTrainConfig, PVNetTrainConfig
 from innovcnn.fields import vector_field_torch
 from innovcnn.losses import masked_smooth_l1
 from innovcnn.nets.innovation import InnovationCNN
-from innovcnn.train import innov_step, train
+from innovcnn.steps import innov_step
+from innovcnn.train import train
 
 
 @pytest.fixture(autouse=True)
@@ -108,13 +109,13 @@ def test_gt_noise_states_carry_the_configured_noise(tiny_data, tmp_path, monkeyp
     """The X(0) that train() feeds the net is the field of keypoints moved by N(0, (noise x diagonal)^2):
     keypoints triangulated from X(0) and from the true field differ by that spread (per coordinate)."""
     seen = []
-    orig = train_mod.innov_step
+    orig = steps_mod.innov_step
 
     def spy(net, optimizer, img, X0, Xgt, mask, *a, **k):
         seen.append((X0.detach().clone(), Xgt.detach().clone(), mask.detach().clone()))
         return orig(net, optimizer, img, X0, Xgt, mask, *a, **k)
 
-    monkeypatch.setattr(train_mod, "innov_step", spy)
+    monkeypatch.setattr(steps_mod, "innov_step", spy)
     c = _icfg(max_steps=6, noise=0.02)
     train("innov", tiny_data, tmp_path, 1, c, progress=False)
     assert len(seen) == 3
@@ -144,7 +145,7 @@ def test_gt_noise_state_spread():
     mask[:, 20:30, 30:40] = 1
     kp = torch.rand(B, 9, 2, generator=g) * torch.tensor([float(W), float(H)])
     for noise in (0.02, 0.05):
-        X0 = train_mod.gt_noise_state(mask, kp, noise, torch.Generator().manual_seed(1))
+        X0 = steps_mod.gt_noise_state(mask, kp, noise, torch.Generator().manual_seed(1))
         d = np.concatenate([_triangulate(X0[b], mask[b]) - kp[b].numpy() for b in range(B)]).ravel()
         sigma = noise * math.hypot(H, W)
         # 1152 values: standard error of the std 2.1 %; measured 1.04 sigma at noise 0.02; allowed +-10 %
@@ -173,7 +174,7 @@ def _resume_matches_uninterrupted(data, tmp_path, monkeypatch, init):
     c = _icfg(init=init, epochs=2, batch_size=4, height=32, width=40)
     c.augment = dataclasses.replace(c.augment, enable=True)               # augmentation draws resume too
     train("innov", data, tmp_path / "a", 1, c, pvnet_ckpt=pv, progress=False)
-    orig, calls = train_mod.innov_step, []
+    orig, calls = steps_mod.innov_step, []
 
     def dies_in_epoch_2(*a, **k):                                           # killed after epoch 1's checkpoint
         calls.append(1)
@@ -181,10 +182,10 @@ def _resume_matches_uninterrupted(data, tmp_path, monkeypatch, init):
             raise _Killed()
         return orig(*a, **k)
 
-    monkeypatch.setattr(train_mod, "innov_step", dies_in_epoch_2)
+    monkeypatch.setattr(steps_mod, "innov_step", dies_in_epoch_2)
     with pytest.raises(_Killed):
         train("innov", data, tmp_path / "b", 1, c, pvnet_ckpt=pv, progress=False)
-    monkeypatch.setattr(train_mod, "innov_step", orig)
+    monkeypatch.setattr(steps_mod, "innov_step", orig)
     train("innov", data, tmp_path / "b", 1, c, resume=True, pvnet_ckpt=pv, progress=False)
     a, b = _losses(tmp_path / "a"), _losses(tmp_path / "b")
     assert [s for s, _ in a] == [2, 4] and [s for s, _ in b] == [s for s, _ in a]

@@ -13,8 +13,11 @@ from datagen import bop
 from datagen.backgrounds import FolderBackgrounds, ProceduralBackgrounds
 from datagen.cli import build_parser, load_config_with_flags
 from datagen.context import build_context
-from datagen.generate import SPLIT_CODES, GenerationError, generate, image_rng, plan_shards
+from datagen.generate import generate
 from datagen.inspection import inspect_dataset
+from datagen.runlock import GenerationError
+from datagen.shards import image_rng, plan_shards
+from datagen.splits import SPLITS
 
 K_SMALL = [[143.1, 0.0, 80.0], [0.0, 143.4, 60.0], [0.0, 0.0, 1.0]]
 # 160x120 for speed; one light per image, so that an image's bytes do not depend on what this process rendered
@@ -29,8 +32,9 @@ def _files(root):
 
 
 def test_val_has_its_own_split_code_and_image_seeds():
-    assert len(set(SPLIT_CODES.values())) == len(SPLIT_CODES)
-    assert SPLIT_CODES["val"] not in (SPLIT_CODES["test"], SPLIT_CODES["train_render"], SPLIT_CODES["train_fuse"])
+    codes = {name: split.code for name, split in SPLITS.items()}
+    assert len(set(codes.values())) == len(codes)
+    assert codes["val"] not in (codes["test"], codes["train_render"], codes["train_fuse"])
     for seed in (0, 5):
         states = {}
         for i in range(50):

@@ -1,6 +1,6 @@
 """PVNet: ResNet-18 encoder-decoder predicting segmentation logits and the unit vector field to K keypoints.
 
-Layout (DESIGN.md, "Networks", after clean-pvnet): the output-stride-8 ResNet-18 (:mod:`innovcnn.nets.resnet`)
+Layout (after clean-pvnet): the output-stride-8 ResNet-18 (:mod:`innovcnn.nets.resnet`)
 whose classifier is replaced by a 3x3 conv 512 -> 256 + BN + ReLU (:class:`Encoder`); then :class:`SkipDecoder`:
 at H/8 concatenate [encoder output 256, layer2 128] -> 3x3 conv -> 128, upsample x2; at H/4 concatenate layer1 ->
 64, upsample; at H/2 concatenate the conv1 features -> 32, upsample; at H concatenate the input -> 32 -> 1x1 conv
@@ -8,8 +8,8 @@ at H/8 concatenate [encoder output 256, layer2 128] -> 3x3 conv -> 128, upsample
 bias-free + BN + LeakyReLU(0.1); upsampling is bilinear with ``align_corners=False``; the output has no activation
 (the field is not normalised). Post-processing (voting, PnP) lives elsewhere.
 
-Input: (B, 3, H, W) RGB normalised by the caller with :func:`innovcnn.nets.resnet.normalize_image` (RGB in [0, 1],
-ImageNet mean / std); H and W multiples of 8 (ValueError otherwise).
+Input: (B, 3, H, W) RGB normalised by the caller with ImageNet mean / std (:func:`innovcnn.data.normalize_image`);
+H and W multiples of 8 (ValueError otherwise).
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from innovcnn.nets.resnet import ResNet18, check_input_size, load_torchvision_weights, normalize_image, scaled
+from innovcnn.nets.resnet import ResNet18, check_input_size, load_torchvision_weights, scaled
 
-__all__ = ["ConvBNLeaky", "Encoder", "PVNet", "SkipDecoder", "normalize_image"]
+__all__ = ["ConvBNLeaky", "Encoder", "PVNet", "SkipDecoder"]
 
 
 class ConvBNLeaky(nn.Sequential):
@@ -114,7 +114,7 @@ class PVNet(nn.Module):
 
     Args:
         num_keypoints: K (9 = 8 FPS points + centre); the field has 2K channels.
-        in_channels: image channels (3, RGB normalised by :func:`normalize_image`).
+        in_channels: image channels (3, RGB normalised by :func:`innovcnn.data.normalize_image`).
         seg_classes: segmentation classes (2: background, object).
         width: channel multiplier of the whole net (1.0 is PVNet; small values only for fast CPU tests;
             parameter names do not change, torchvision weights need 1.0).

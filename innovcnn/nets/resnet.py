@@ -5,14 +5,14 @@ torchvision is not a dependency: the network is written here, with the module na
 ``conv2``, ``bn2``, ``downsample.0`` / ``downsample.1``, then ``fc``), so that a torchvision ImageNet state_dict file
 loads by path with :func:`load_torchvision_weights`.
 
-Convention (DESIGN.md, "Networks"): with ``dilated=True`` layer3 and layer4 keep the H/8 resolution of layer2: their
+Convention (after clean-pvnet): with ``dilated=True`` layer3 and layer4 keep the H/8 resolution of layer2: their
 first block has stride 1 (the 1x1 shortcut conv too) and every 3x3 conv in layer3 / layer4 has dilation 2 / 4
 (padding = dilation), as clean-pvnet's ``resnet18(output_stride=8)`` does. (torchvision's
 ``replace_stride_with_dilation=[False, True, True]`` gives the same strides; its first dilated block keeps the previous
 dilation in its first conv, and torchvision's own BasicBlock refuses dilation altogether.)
 
-Input normalisation is the caller's: RGB in [0, 1], then :func:`normalize_image` (ImageNet mean / std), as the
-torchvision weights expect.
+Input normalisation is the caller's: ImageNet mean / std, as the torchvision weights expect
+(:func:`innovcnn.data.normalize_image`).
 """
 
 from __future__ import annotations
@@ -28,38 +28,17 @@ from torch import Tensor, nn
 from ..errors import InnovcnnError
 
 __all__ = [
-    "IMAGENET_MEAN",
-    "IMAGENET_STD",
     "BasicBlock",
     "ResNet18",
     "check_input_size",
     "load_torchvision_weights",
-    "normalize_image",
     "scaled",
 ]
 
 logger = logging.getLogger(__name__)
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
 #: conv1 adaptation modes of :func:`load_torchvision_weights` for a model whose conv1 does not take 3 channels.
 CONV1_MODES = ("mean", "rgb_first", "random")
-
-
-def normalize_image(img: Tensor) -> Tensor:
-    """ImageNet normalisation of an RGB batch.
-
-    Args:
-        img: (B, 3, H, W) float, RGB in [0, 1].
-    Returns:
-        (B, 3, H, W), ``(img - mean) / std`` per channel; device and dtype of ``img``.
-    """
-    if img.ndim != 4 or img.shape[1] != 3:
-        raise ValueError(f"normalize_image: expected (B, 3, H, W) RGB, got shape {tuple(img.shape)}")
-    mean = torch.tensor(IMAGENET_MEAN, device=img.device, dtype=img.dtype).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, device=img.device, dtype=img.dtype).view(1, 3, 1, 1)
-    return (img - mean) / std
 
 
 def check_input_size(x: Tensor, name: str = "input") -> None:
