@@ -31,12 +31,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
+from datagen.targets import vector_field  # noqa: E402
 from innovcnn.augment import AugmentConfig, augment  # noqa: E402
 from innovcnn.data import PoseDataset, read_image, read_mask, worker_init_fn  # noqa: E402
-from innovcnn.fields import (
-    vector_field,  # noqa: E402
-    vector_field_torch,  # noqa: E402
-)
+from innovcnn.fields import vector_field_torch  # noqa: E402
 
 
 def _loader_rate(ds: PoseDataset, workers: int, batch: int, samples: int) -> tuple[float, float]:

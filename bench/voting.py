@@ -1,7 +1,7 @@
 """Benchmark: RANSAC voting, milliseconds per image, 9 keypoints, 120x160 and 480x640, CPU (and CUDA).
 
 Masks are random smooth blobs covering about 15% of the image; the field is the exact one from
-innovcnn.fields.vector_field with 5 degrees of angle noise and 10% outlier pixels, like a trained network's.
+datagen.targets.vector_field with 5 degrees of angle noise and 10% outlier pixels, like a trained network's.
 Each case runs twice in the same process: with the refit as it was (one image at a time, a host
 synchronisation per image, keypoint block and Gauss-Newton step: "per-image") and as it is (all rows together,
 no synchronisation inside the refit on a GPU: "batched"); the keypoints of the two must agree. The host reads
@@ -21,8 +21,8 @@ import cv2
 import numpy as np
 import torch
 
+from datagen.targets import vector_field
 from innovcnn import voting as V
-from innovcnn.fields import vector_field
 from innovcnn.voting import ransac_voting
 
 

@@ -32,11 +32,11 @@ from torch.utils.data import Dataset
 
 from datagen.bop import BopError, iter_split, load_keypoints
 from datagen.geometry import project_points
+from datagen.targets import vector_field
 
 from .augment import AugmentConfig, sample_zoom_affine
 from .augment import augment as augment_sample
 from .errors import InnovcnnError
-from .fields import vector_field
 
 __all__ = ["DatasetError", "PoseDataset", "IMAGENET_MEAN", "IMAGENET_STD", "normalize_image", "jpeg_reduction",
            "read_image", "read_mask", "worker_init_fn"]
@@ -180,7 +180,7 @@ class PoseDataset(Dataset):
     * ``img`` (3, h, w) float32 normalised RGB; ``img_raw`` (3, h, w) uint8 RGB with ``return_raw``;
     * ``mask`` (h, w) uint8 visible mask of the instance (0/1);
     * ``vertex`` (2K, h, w) float32 unit vectors to the keypoints inside the mask
-      (:func:`innovcnn.fields.vector_field`; absent with ``with_vertex=False``);
+      (:func:`datagen.targets.vector_field`; absent with ``with_vertex=False``);
     * ``kpts_2d`` (K, 2) float32 output pixels; ``kpts_3d`` (K, 3) float32 mm, model frame;
     * ``K`` (3, 3) float32: ``A @ K_source`` with A the 3x3 form of ``affine``;
     * ``affine`` (2, 3) float64, source -> output pixels (``kpts_2d = affine @ [x, y, 1]``), the affine the image

@@ -1,5 +1,5 @@
-"""Vector fields: the true field of keypoints (numpy for one sample, torch for a batch), normalisation of a
-predicted field.
+"""Vector fields in torch: the true field of keypoints for a batch (the numpy field of one sample is
+:func:`datagen.targets.vector_field`, the entry point users call), normalisation of a predicted field.
 
 Convention (docs/design.md, "Vector-field targets"): pixel p = (x = column, y = row) centred at integer
 coordinates; for p inside the mask and keypoint k the target is (k - p) / ||k - p||, zero outside the mask and
@@ -9,39 +9,15 @@ and the 2D keypoints after augmentation.
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["vector_field", "vector_field_torch", "normalize_field"]
-
-
-def vector_field(mask: np.ndarray, kpts_2d: np.ndarray) -> np.ndarray:
-    """Unit vector field from mask pixels to keypoints, for one sample.
-
-    Args:
-        mask: (H, W) bool (or 0/1), the visible mask.
-        kpts_2d: (K, 2) float, keypoints in pixels (x, y); may lie outside the image.
-    Returns:
-        (2K, H, W) float32; zero outside the mask. A pixel exactly on a keypoint gets (0, 0).
-    """
-    mask = np.asarray(mask).astype(bool)
-    kpts = np.asarray(kpts_2d, dtype=np.float64).reshape(-1, 2)
-    H, W = mask.shape
-    K = kpts.shape[0]
-    out = np.zeros((K, 2, H, W), dtype=np.float32)
-    ys, xs = np.nonzero(mask)
-    if ys.size:
-        d = kpts[:, None, :] - np.stack([xs, ys], axis=1)[None, :, :].astype(np.float64)  # (K, P, 2)
-        n = np.linalg.norm(d, axis=2, keepdims=True)
-        d = np.divide(d, n, out=np.zeros_like(d), where=n > 0)
-        out[:, 0, ys, xs] = d[:, :, 0]
-        out[:, 1, ys, xs] = d[:, :, 1]
-    return out.reshape(2 * K, H, W)
+__all__ = ["vector_field_torch", "normalize_field"]
 
 
 def vector_field_torch(mask: Tensor, kpts_2d: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
-    """Unit vectors from mask pixels to keypoints, for a batch (:func:`vector_field` of each sample, in torch).
+    """Unit vectors from mask pixels to keypoints, for a batch (:func:`datagen.targets.vector_field` of each
+    sample, in torch).
 
     Args:
         mask: (B, H, W) bool or 0/1.

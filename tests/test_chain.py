@@ -7,7 +7,7 @@ from gen_fixture import OBJECTS, small_config
 
 from datagen import bop
 from datagen.generate import generate
-from innovcnn.fields import vector_field
+from datagen.targets import vector_field
 from innovcnn.metrics import add
 from innovcnn.pnp import solve_pnp
 from innovcnn.voting import ransac_voting

@@ -1,5 +1,5 @@
 """innovcnn.data.PoseDataset on tiny synthetic BOP datasets (tests/bop_fixture.py), and the vector-field
-target (innovcnn.fields) against a plain loop."""
+target (datagen.targets, innovcnn.fields) against a plain loop."""
 
 import json
 import math
@@ -14,9 +14,10 @@ import torch
 from bop_fixture import LINEMOD_K, write_tiny_bop
 from torch.utils.data import DataLoader
 
+from datagen.targets import vector_field
 from innovcnn.augment import AugmentConfig
 from innovcnn.data import IMAGENET_MEAN, IMAGENET_STD, DatasetError, PoseDataset
-from innovcnn.fields import vector_field, vector_field_torch
+from innovcnn.fields import vector_field_torch
 
 GEOM_ONLY = dict(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0, blur_prob=0.0)
 QUARTER = np.array([[0.25, 0, -0.375], [0, 0.25, -0.375]])

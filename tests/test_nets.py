@@ -5,8 +5,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from datagen.targets import vector_field
 from innovcnn.data import IMAGENET_MEAN, IMAGENET_STD
-from innovcnn.fields import vector_field
 from innovcnn.losses import innovation_loss, pvnet_loss
 from innovcnn.nets.innovation import EstimateAutoencoder, InnovationCNN, InnovationEstimator, pixel_coordinates
 from innovcnn.nets.pvnet import PVNet

@@ -133,7 +133,7 @@ def test_round_trip_field_voting_pnp():
     """Known pose -> projected keypoints -> exact field on the object's silhouette -> voting -> PnP -> pose."""
     import torch
 
-    from innovcnn.fields import vector_field
+    from datagen.targets import vector_field
     from innovcnn.voting import ransac_voting
 
     rng = np.random.default_rng(6)

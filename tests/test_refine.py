@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
+from datagen.targets import vector_field
 from innovcnn.config import InnovTrainConfig
-from innovcnn.fields import vector_field
 from innovcnn.metrics import add, state_distance
 from innovcnn.nets.innovation import InnovationCNN
 from innovcnn.pnp import solve_pnp

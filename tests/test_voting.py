@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from innovcnn.fields import vector_field
+from datagen.targets import vector_field
 from innovcnn.voting import ransac_voting, voting_failures
 
 H, W = 120, 160

@@ -7,11 +7,11 @@ import pytest
 import torch
 from bop_fixture import write_tiny_bop
 
+from datagen.targets import vector_field
 from innovcnn.augment import AugmentConfig, mask_box, transform_points, warp_image, warp_mask, zoom_affine
 from innovcnn.config import EvaluateConfig, ZoomConfig
 from innovcnn.data import PoseDataset, read_image, read_mask
 from innovcnn.evaluate import load_object_model, score_pose
-from innovcnn.fields import vector_field
 from innovcnn.inference import pose_from_field, zoom_affines
 
 
