@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Installs what the project needs, idempotently: system GL libraries (apt, when root), a virtual
 # environment in .venv with the CPU build of torch where there is no NVIDIA GPU, and the package itself.
-# Usage: scripts/setup.sh [dev|plots|dask ...]   (extras to install; default: dev,plots,dask)
+# Usage: scripts/setup.sh [dev|plots|dask|physics ...]   (extras to install; default: dev,plots,dask,physics)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PY=${PYTHON:-python3}
-EXTRAS=${1:-dev,plots,dask}
+EXTRAS=${1:-dev,plots,dask,physics}
 
 have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
 missing=()
