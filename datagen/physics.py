@@ -37,20 +37,24 @@ GRAVITY = 9.81                     # m/s^2, along -z
 
 @contextlib.contextmanager
 def _quiet_stdout():
-    """Silence the C library's own prints to fd 1 (pybullet's build banner, VHACD's progress)."""
+    """Silence the C library's own prints to fd 1 and 2 (pybullet's build banner, VHACD's progress); Python
+    exceptions still propagate."""
     import ctypes
     import sys
     libc = ctypes.CDLL(None)
     sys.stdout.flush()
-    saved = os.dup(1)
+    sys.stderr.flush()
+    saved = {fd: os.dup(fd) for fd in (1, 2)}
     try:
         with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
+            for fd in saved:
+                os.dup2(null.fileno(), fd)
         yield
     finally:
-        libc.fflush(None)                  # the C library's buffered prints go to /dev/null, not later to fd 1
-        os.dup2(saved, 1)
-        os.close(saved)
+        libc.fflush(None)                  # the C library's buffered prints go to /dev/null, not later
+        for fd, dup in saved.items():
+            os.dup2(dup, fd)
+            os.close(dup)
 
 
 class PhysicsError(DatagenError):

@@ -104,3 +104,13 @@ def test_convex_decomposition_is_cached_by_content(meshes, tmp_path, monkeypatch
     with pytest.raises(AttributeError):                                 # another mesh: decomposed again
         physics.convex_decomposition(moved, m.faces, tmp_path, "obj_000001")
     assert calls
+
+
+def test_the_simulator_prints_nothing():
+    """pybullet prints a build banner from C at import; library code prints nothing (a fresh process, where the
+    import happens)."""
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-c", "from datagen import physics; physics.World().close(); print('ok')"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout == "ok\n" and r.stderr == "", (r.stdout, r.stderr)
