@@ -32,3 +32,21 @@ def small_config(tmp_path: Path, **kw):
 
 # a 160x120 camera for fast generation tests (LINEMOD's K scaled by a quarter, rounded)
 SMALL_CAM = {"width": 160, "height": 120, "K": [[143.1, 0.0, 81.3], [0.0, 143.4, 60.5], [0.0, 0.0, 1.0]]}
+
+
+def one_line_error(res, *needles) -> str:
+    """The one line of a datagen command that failed on bad input: ``res`` = (rc, stdout, stderr) of the
+    ``run`` fixture; exit 2, one non-empty stderr line starting ``datagen: error: `` and holding every needle."""
+    rc, _, err = res
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1, err
+    assert lines[0].startswith("datagen: error: "), lines[0]
+    for n in needles:
+        assert n in lines[0], lines[0]
+    return lines[0]
+
+
+def file_tree(root: Path) -> dict:
+    """{relative path: bytes} of the files under ``root`` (through links; dataset.yaml left out)."""
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name != "dataset.yaml"}

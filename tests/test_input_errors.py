@@ -7,7 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
+from gen_fixture import OBJECTS, SMALL_CAM, one_line_error, small_pipeline
 
 from datagen import cli
 from datagen.config import ConfigError, load_pipeline
@@ -19,14 +19,6 @@ TINY = dict(rendered=2, test=0, camera=CAM, poses={"distance_mm": [250.0, 400.0]
             generate={"workers": 1, "scene_size": 2, "shard_size": 1})
 
 
-def one_line(res, *needles) -> str:
-    rc, _, err = res
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert rc == 2 and len(lines) == 1, err
-    assert lines[0].startswith("datagen: error: "), lines[0]
-    for n in needles:
-        assert n in lines[0], lines[0]
-    return lines[0]
 
 
 def pipeline(tmp_path: Path, **kw) -> Path:
@@ -42,7 +34,7 @@ def pipeline(tmp_path: Path, **kw) -> Path:
 @pytest.mark.parametrize("obj_id", [1000, 4321])
 def test_object_ids_from_1000_are_refused_up_front(tmp_path, run, obj_id):
     p = pipeline(tmp_path, objects=[{**OBJECTS[0], "id": obj_id}])
-    one_line(run("generate", p, "--out", tmp_path / "o"), str(p), "'objects[0].id' is", str(obj_id), "<= 999")
+    one_line_error(run("generate", p, "--out", tmp_path / "o"), str(p), "'objects[0].id' is", str(obj_id), "<= 999")
     assert not (tmp_path / "o").exists()
 
 
@@ -75,7 +67,7 @@ def test_a_missing_texture_named_by_the_mtl_is_an_error(tmp_path, run):
     with pytest.raises(MeshError, match=f"{png}: texture file not found \\(for mesh {OBJECTS[0]['mesh']}\\)"):
         load_mesh(Path(OBJECTS[0]["mesh"]), units="mm", texture=png)          # the same for `texture:`
     p = pipeline(tmp_path, objects=[{**OBJECTS[0], "mesh": str(obj)}])
-    one_line(run("generate", p, "--out", tmp_path / "o"), str(png), "texture file not found")
+    one_line_error(run("generate", p, "--out", tmp_path / "o"), str(png), "texture file not found")
     assert not (tmp_path / "o").exists()
     # `texture:` names the image instead: the explicit one wins, no error
     m = load_mesh(obj, units="mm", texture=Path(OBJECTS[0]["mesh"]).with_suffix(".png"))
@@ -110,14 +102,14 @@ def test_an_mtl_texture_outside_the_mesh_folder_is_used(tmp_path):
 ])
 def test_bad_values_are_one_line_naming_file_and_key(tmp_path, run, section, needle):
     p = pipeline(tmp_path, **section)
-    one_line(run("generate", p, "--out", tmp_path / "o"), str(p), needle)
+    one_line_error(run("generate", p, "--out", tmp_path / "o"), str(p), needle)
     assert not (tmp_path / "o").exists()
 
 
 def test_a_mesh_1000_times_too_large_for_its_units(tmp_path, run, caplog):
     p = pipeline(tmp_path, objects=[{**OBJECTS[0], "units": "m"}])
     with caplog.at_level(logging.WARNING, logger="datagen"):
-        line = one_line(run("generate", p, "--out", tmp_path / "o"), "objects[0] (id 1,", OBJECTS[0]["mesh"],
+        line = one_line_error(run("generate", p, "--out", tmp_path / "o"), "objects[0] (id 1,", OBJECTS[0]["mesh"],
                         "no pose with visible fraction", "check 'objects[0].units'")
     assert "mm across" in line
     assert "mm across (bounding-box diagonal) read with units 'm'; if the file is in mm, set units: mm" in caplog.text
@@ -127,11 +119,11 @@ def test_a_mesh_1000_times_too_large_for_its_units(tmp_path, run, caplog):
 def test_output_under_a_file_or_under_sys(tmp_path, run):
     p = pipeline(tmp_path)
     (tmp_path / "afile").write_text("x")
-    one_line(run("generate", p, "--out", tmp_path / "afile" / "out"), "cannot create the output folder",
+    one_line_error(run("generate", p, "--out", tmp_path / "afile" / "out"), "cannot create the output folder",
              f"{tmp_path / 'afile'} is a file")
     assert (tmp_path / "afile").read_text() == "x"
     if Path("/sys").is_dir() and not Path("/sys/datagen_test").exists():
-        one_line(run("generate", p, "--out", "/sys/datagen_test/out"), "/sys/datagen_test/out: cannot create the "
+        one_line_error(run("generate", p, "--out", "/sys/datagen_test/out"), "/sys/datagen_test/out: cannot create the "
                  "output folder")
         assert not Path("/sys/datagen_test").exists()
 
@@ -157,7 +149,7 @@ def test_read_only_output_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, 
     monkeypatch.setattr(Path, "write_text", read_only(Path.write_text))
     monkeypatch.setattr(Path, "write_bytes", read_only(Path.write_bytes))
     monkeypatch.setattr(os, "open", os_open)
-    one_line(run("generate", pipeline(tmp_path), "--out", out), f"cannot write {out}", "Read-only file system")
+    one_line_error(run("generate", pipeline(tmp_path), "--out", out), f"cannot write {out}", "Read-only file system")
     assert not out.exists()
 
 

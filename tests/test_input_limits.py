@@ -5,7 +5,7 @@ import time
 from pathlib import Path
 
 import pytest
-from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
+from gen_fixture import OBJECTS, SMALL_CAM, one_line_error, small_pipeline
 
 from datagen.config import ConfigError, load_pipeline
 from datagen.generate import generate
@@ -15,14 +15,6 @@ TINY = dict(rendered=2, test=0, objects=OBJECTS[:1], camera=SMALL_CAM, poses={"d
             generate={"workers": 1, "scene_size": 2, "shard_size": 1})
 
 
-def one_line(res, *needles) -> str:
-    rc, _, err = res
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert rc == 2 and len(lines) == 1, err
-    assert lines[0].startswith("datagen: error: "), lines[0]
-    for n in needles:
-        assert n in lines[0], lines[0]
-    return lines[0]
 
 
 def pipeline(tmp_path: Path, name: str = "p.yaml", **kw) -> Path:
@@ -41,11 +33,11 @@ def test_a_mesh_with_too_few_vertices_for_the_keypoints_is_one_line(tmp_path, ru
     mesh = tmp_path / "small.obj"
     mesh.write_text(text)
     needles = (str(mesh), f"{n_vertices} vertices", "8 FPS keypoints")
-    one_line(run("keypoints", str(mesh), "--units", "mm", "--json"), *needles, "--num-fps")
-    one_line(run("keypoints", str(mesh), "--units", "mm", "--out", tmp_path / "kp.json"), *needles)
+    one_line_error(run("keypoints", str(mesh), "--units", "mm", "--json"), *needles, "--num-fps")
+    one_line_error(run("keypoints", str(mesh), "--units", "mm", "--out", tmp_path / "kp.json"), *needles)
     assert not (tmp_path / "kp.json").exists() and not (tmp_path / "kp.json.tmp").exists()
     p = pipeline(tmp_path, objects=[{"id": 1, "name": "small", "mesh": str(mesh), "units": "mm"}])
-    one_line(run("generate", p, "--out", tmp_path / "o"), *needles, "'keypoints.num_fps'")
+    one_line_error(run("generate", p, "--out", tmp_path / "o"), *needles, "'keypoints.num_fps'")
     assert not (tmp_path / "o").exists()
     rc, out, err = run("keypoints", str(mesh), "--units", "mm", "--num-fps", "3", "--json")   # fewer are fine
     assert rc == 0 and '"fps"' in out, err
@@ -64,10 +56,10 @@ def test_a_count_whose_shard_plan_exceeds_the_limit_is_refused_at_once(tmp_path,
     for n in needles:
         assert n in str(err.value)
     out = tmp_path / "o"
-    one_line(run("generate", p, "--out", out), str(p), *needles)
+    one_line_error(run("generate", p, "--out", out), str(p), *needles)
     assert not out.exists()
     small = pipeline(tmp_path, name="small.yaml", generate=gen)           # the count given on the command line
-    one_line(run("generate", small, "--out", out, "--test", "1000000000"), *needles)
+    one_line_error(run("generate", small, "--out", out, "--test", "1000000000"), *needles)
     assert not out.exists()
     cfg = load_pipeline(small)                                            # built in code: generate() refuses it
     cfg = dataclasses.replace(cfg, test=dataclasses.replace(cfg.test, count=1_000_000_000))

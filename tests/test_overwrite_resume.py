@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
+from gen_fixture import OBJECTS, SMALL_CAM, file_tree, one_line_error, small_pipeline
 
 from datagen.config import load_pipeline
 from datagen.generate import generate
@@ -19,18 +19,8 @@ SMALL = dict(rendered=4, test=2, camera=CAM, poses={"distance_mm": [250.0, 400.0
              generate={"workers": 1, "scene_size": 4, "shard_size": 2})
 
 
-def _one_line_error(res, *needles):
-    rc, _, err = res
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert rc == 2 and len(lines) == 1, err
-    for n in needles:
-        assert n in lines[0], lines[0]
-    return lines[0]
 
 
-def _tree(root: Path) -> dict:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name != "dataset.yaml"}
 
 
 @pytest.fixture(scope="module")
@@ -61,11 +51,11 @@ def test_overwrite_refuses_a_folder_that_is_not_a_dataset(made, run):
     (out / "sub").mkdir(parents=True)
     (out / "notes.txt").write_text("mine")
     (out / "sub" / "data.bin").write_bytes(b"\0" * 10)
-    _one_line_error(run("generate", p, "--out", out, "--overwrite"), str(out), "--overwrite refused")
+    one_line_error(run("generate", p, "--out", out, "--overwrite"), str(out), "--overwrite refused")
     assert sorted(q.relative_to(out).as_posix() for q in out.rglob("*")) == ["notes.txt", "sub", "sub/data.bin"]
     # a dataset.yaml that is not ours does not make it ours
     (out / "dataset.yaml").write_text("just: a file\n")
-    _one_line_error(run("generate", p, "--out", out, "--overwrite"), "--overwrite refused")
+    one_line_error(run("generate", p, "--out", out, "--overwrite"), "--overwrite refused")
     assert (out / "notes.txt").read_text() == "mine"
 
 
@@ -79,17 +69,17 @@ def test_overwrite_replaces_our_dataset_and_keeps_what_is_not_ours(made, run, ca
     assert rc == 0, err
     assert "kept 1 entry datagen did not write: notes.txt" in caplog.text
     assert (out / "notes.txt").read_text() == "mine"
-    tree = _tree(out)
+    tree = file_tree(out)
     tree.pop("notes.txt")
-    assert tree == _tree(tmp / "ref")
+    assert tree == file_tree(tmp / "ref")
 
 
 def test_overwrite_with_resume_is_an_error(made, run):
     tmp, p, _ = made
     out = _copy(made, "both")
-    before = _tree(out)
-    _one_line_error(run("generate", p, "--out", out, "--overwrite", "--resume"), "--resume and --overwrite")
-    assert _tree(out) == before
+    before = file_tree(out)
+    one_line_error(run("generate", p, "--out", out, "--overwrite", "--resume"), "--resume and --overwrite")
+    assert file_tree(out) == before
     with pytest.raises(GenerationError, match="exclude each other"):
         generate(load_pipeline(p), out=out, resume=True, overwrite=True, progress=False)
 
@@ -100,11 +90,11 @@ def test_overwrite_with_resume_is_an_error(made, run):
 def test_resume_refuses_changed_inputs_naming_them(made, tmp_path, run):
     tmp, p, mesh = made
     out = _copy(made, "changed")
-    before = _tree(out)
+    before = file_tree(out)
     original = mesh.read_bytes()
     try:
         mesh.write_bytes(original + b"\n# edited\n")
-        line = _one_line_error(run("generate", p, "--out", out, "--resume"), "--resume refused", "input files changed",
+        line = one_line_error(run("generate", p, "--out", out, "--resume"), "--resume refused", "input files changed",
                                f"object 1 mesh {mesh} (changed)")
         assert "texture" not in line
     finally:
@@ -113,10 +103,10 @@ def test_resume_refuses_changed_inputs_naming_them(made, tmp_path, run):
     original_tex = tex.read_bytes()
     try:
         tex.write_bytes(original_tex + b"\0")
-        _one_line_error(run("generate", p, "--out", out, "--resume"), f"object 1 texture {tex} (changed)")
+        one_line_error(run("generate", p, "--out", out, "--resume"), f"object 1 texture {tex} (changed)")
     finally:
         tex.write_bytes(original_tex)
-    assert _tree(out) == before
+    assert file_tree(out) == before
     rc, stdout, err = run("generate", p, "--out", out, "--resume")     # inputs restored: nothing to do
     assert rc == 0 and '"written": 0' in stdout, err
 
@@ -140,14 +130,14 @@ def test_resume_refuses_a_changed_background_list(tmp_path):
 def test_resume_redoes_images_whose_files_are_missing_or_truncated(made):
     tmp, p, _ = made
     out = _copy(made, "damaged")
-    ref = _tree(tmp / "ref")
+    ref = file_tree(tmp / "ref")
     scene = out / "train_render" / "001000"
     (scene / "rgb" / "000001.jpg").unlink()                                  # deleted
     d = scene / "depth" / "000002.png"
     d.write_bytes(d.read_bytes()[:-40])                                      # truncated
     (out / "test" / "000000" / "mask_visib" / "000001_000000.png").write_bytes(b"")   # zero bytes
     s = generate(load_pipeline(p), out=out, resume=True, progress=False)
-    assert _tree(out) == ref
+    assert file_tree(out) == ref
     assert s["repaired"] == {"train_render/001000": 2, "test/000000": 1}
     assert s["written"] == 4 + 2, s             # the shards holding them: two of scene 1000, one of the test scene
     assert not list(out.rglob("*.tmp")) and not list(out.rglob(".done_*"))
@@ -159,7 +149,7 @@ def test_resume_redoes_a_scene_whose_json_is_broken(made):
     gt = out / "train_render" / "001000" / "scene_gt.json"
     gt.write_text(gt.read_text()[:30])
     s = generate(load_pipeline(p), out=out, resume=True, progress=False)
-    assert _tree(out) == _tree(tmp / "ref")
+    assert file_tree(out) == file_tree(tmp / "ref")
     assert s["repaired"] == {"train_render/001000": 1} and s["written"] == 4
 
 
@@ -170,6 +160,6 @@ def test_resume_of_a_malformed_or_tagged_dataset_yaml_is_one_line(made, run):
     for text, needle in (("config: [unclosed\n", "invalid YAML"), ("!!python/object:os.system {}\n", "invalid YAML"),
                          ("- a list\n", "no config, seed and versions")):
         meta.write_text(text)
-        _one_line_error(run("generate", p, "--out", out, "--resume"), str(meta), "not a dataset.yaml written by "
+        one_line_error(run("generate", p, "--out", out, "--resume"), str(meta), "not a dataset.yaml written by "
                         "datagen", needle)
     assert yaml.safe_load(meta.read_text()) == ["a list"]

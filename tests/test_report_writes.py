@@ -40,15 +40,20 @@ def test_a_full_disk_keeps_the_previous_report_file(tmp_path, monkeypatch, earli
     assert not list(tmp_path.glob("*.tmp"))                                 # no stray temporary file
 
 
-def test_a_full_disk_leaves_no_partial_overlay(tmp_path, monkeypatch):
+def _overlay_input(tmp_path):
+    """(object model of a tiny dataset, one overlay record of a pose at 700 mm) for write_overlays."""
     from bop_fixture import LINEMOD_K, write_tiny_bop
 
     from innovcnn.evaluate import load_object_model
-    data = write_tiny_bop(tmp_path / "d", n_images=1, split="test", seed=2)
-    obj = load_object_model(data, 1)
+    obj = load_object_model(write_tiny_bop(tmp_path / "d", n_images=1, split="test", seed=2), 1)
     pose = {"R": np.eye(3), "t": np.array([0.0, 0.0, 700.0])}
-    ov = {"image": np.zeros((48, 64, 3), np.uint8), "K": LINEMOD_K / [[10], [10], [1]], "gt": (np.eye(3), pose["t"]),
-          "steps": [(0, pose)], "kpts": [(0, np.zeros((9, 2)))], "kpts_gt": np.zeros((9, 2))}
+    return obj, {"image": np.zeros((48, 64, 3), np.uint8), "K": LINEMOD_K / [[10], [10], [1]],
+                 "gt": (np.eye(3), pose["t"]), "steps": [(0, pose)], "kpts": [(0, np.zeros((9, 2)))],
+                 "kpts_gt": np.zeros((9, 2))}
+
+
+def test_a_full_disk_leaves_no_partial_overlay(tmp_path, monkeypatch):
+    obj, ov = _overlay_input(tmp_path)
     out = tmp_path / "ov"
     state = disk_full(monkeypatch, out, "obj_000001_001.png*")
     with pytest.raises(InnovcnnError) as err:
@@ -67,14 +72,7 @@ def test_report_is_written_whole(tmp_path, earlier_report):
 
 
 def test_an_earlier_evaluations_further_overlays_are_removed(tmp_path):
-    from bop_fixture import LINEMOD_K, write_tiny_bop
-
-    from innovcnn.evaluate import load_object_model
-    data = write_tiny_bop(tmp_path / "d", n_images=1, split="test", seed=2)
-    obj = load_object_model(data, 1)
-    pose = {"R": np.eye(3), "t": np.array([0.0, 0.0, 700.0])}
-    ov = {"image": np.zeros((48, 64, 3), np.uint8), "K": LINEMOD_K / [[10], [10], [1]], "gt": (np.eye(3), pose["t"]),
-          "steps": [(0, pose)], "kpts": [(0, np.zeros((9, 2)))], "kpts_gt": np.zeros((9, 2))}
+    obj, ov = _overlay_input(tmp_path)
     out = tmp_path / "ov"
     write_overlays([ov, ov, ov], obj, out, 1)
     write_overlays([ov], obj, out, 2)

@@ -7,7 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
+from gen_fixture import OBJECTS, SMALL_CAM, file_tree, one_line_error, small_pipeline
 
 from datagen.config import load_pipeline
 from datagen.generate import generate
@@ -19,19 +19,8 @@ SMALL = dict(rendered=4, test=2, objects=OBJECTS[:1], camera=SMALL_CAM, poses={"
 OLD = (1_000_000_000, 1_000_000_000)         # atime, mtime in s: a write through a link would change the mtime
 
 
-def _one_line_error(res, *needles) -> str:
-    rc, _, err = res
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert rc == 2 and len(lines) == 1, err
-    for n in needles:
-        assert n in lines[0], lines[0]
-    return lines[0]
 
 
-def _tree(root: Path) -> dict:
-    """{relative path: bytes} of the files under ``root`` (through links; dataset.yaml left out)."""
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name != "dataset.yaml"}
 
 
 def _entries(root: Path) -> list:
@@ -108,10 +97,10 @@ def test_overwrite_keeps_and_names_the_user_files_inside_the_dataset_folders(mad
     # a folder left holding only user files stays (val/ is not made by this config)
     assert sorted(q.name for q in (out / "val").rglob("*")) == ["000000", "notes.md"]
     assert not depth.is_symlink()
-    tree = _tree(out)
+    tree = file_tree(out)
     for rel in (*USER_FILES, "test/000000/extra/data.bin"):      # (rglob does not go through the link)
         tree.pop(rel)
-    assert tree == _tree(tmp / "ref")
+    assert tree == file_tree(tmp / "ref")
 
 
 # --------------------------------------------------------------------- item 2: never write through a link
@@ -145,7 +134,7 @@ def test_resume_replaces_file_links_and_never_writes_through_them(made, tmp_path
     for rel in LINKED:
         assert not (out / rel).is_symlink() and (out / rel).is_file(), rel
     assert not os.path.lexists(out / ".datagen_run.json")
-    assert _tree(out) == _tree(tmp / "ref")
+    assert file_tree(out) == file_tree(tmp / "ref")
 
 
 @pytest.mark.parametrize("rel", ["test/000000/rgb", "test/000000", "test", "models"])
@@ -160,7 +149,7 @@ def test_resume_refuses_a_linked_folder_naming_it_and_writes_nothing(made, tmp_p
         os.utime(q, OLD, follow_symlinks=False)
     outside_before = sorted((q.relative_to(target).as_posix(), q.stat().st_mtime_ns) for q in target.rglob("*"))
     before = _entries(out)
-    _one_line_error(run("generate", p, "--out", out, "--resume"), str(out / rel), "symbolic link")
+    one_line_error(run("generate", p, "--out", out, "--resume"), str(out / rel), "symbolic link")
     assert sorted((q.relative_to(target).as_posix(), q.stat().st_mtime_ns) for q in target.rglob("*")) \
         == outside_before
     assert _entries(out) == before
