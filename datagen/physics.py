@@ -27,7 +27,7 @@ from .errors import DatagenError
 from .files import atomic_write_bytes
 
 __all__ = ["PhysicsError", "Body", "SimResult", "World", "convex_decomposition", "random_rotation", "stable_poses",
-           "place_on_surface", "penetration_mm"]
+           "place_on_surface"]
 
 log = logging.getLogger(__name__)
 
@@ -119,10 +119,12 @@ def convex_decomposition(vertices_mm: np.ndarray, faces: np.ndarray, cache_dir: 
 @dataclass(frozen=True)
 class Body:
     """A body of a scene: ``key`` (the caller's: an object id or a distractor's), the collision OBJ (metres,
-    :func:`convex_decomposition`), the mesh vertices in mm (for placement and checks) and its mass in kg."""
+    :func:`convex_decomposition`), the mesh's vertices in mm and faces (for placement and checks) and its mass
+    in kg."""
     key: object
     collision: Path
     vertices: np.ndarray
+    faces: np.ndarray
     mass: float = 0.2
 
     @property
@@ -282,12 +284,12 @@ def stable_poses(vertices_mm: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray
     return T.copy(), prob.copy()
 
 
-def place_on_surface(bodies: list[Body], rng: np.random.Generator, area_mm: float, faces: dict,
+def place_on_surface(bodies: list[Body], rng: np.random.Generator, area_mm: float,
                      upright: bool = False, max_tries: int = 100) -> list:
     """Poses ``(R_m2w, t_m2w mm)`` on the plane without simulation: each body upright (its mesh frame's z up,
     lifted to rest on z = 0) or in one of its stable poses drawn by probability, at a random yaw and a random
     position in the square of side ``area_mm`` whose footprint circle overlaps no earlier one (redrawn up to
-    ``max_tries`` times; then placed anyway, beside the others). ``faces``: body key -> (F, 3) faces."""
+    ``max_tries`` times; then placed anyway, beside the others)."""
     placed: list = []
     out = []
     for b in bodies:
@@ -295,7 +297,7 @@ def place_on_surface(bodies: list[Body], rng: np.random.Generator, area_mm: floa
             T0 = np.eye(4)
             T0[2, 3] = -float(b.vertices[:, 2].min())
         else:
-            T, prob = stable_poses(b.vertices, faces[b.key])
+            T, prob = stable_poses(b.vertices, b.faces)
             T0 = T[int(rng.choice(len(prob), p=prob / prob.sum()))]
         yaw = rng.uniform(0.0, 2 * np.pi)
         Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
@@ -312,18 +314,3 @@ def place_on_surface(bodies: list[Body], rng: np.random.Generator, area_mm: floa
         t = np.array([xy[0] - centre[0], xy[1] - centre[1], -float(v[:, 2].min())])
         out.append((R, t))
     return out
-
-
-def penetration_mm(vertices_a: np.ndarray, faces_a: np.ndarray, pose_a, vertices_b: np.ndarray, pose_b) -> float:
-    """How deep (mm, >= 0) the vertices of mesh B at ``pose_b`` reach inside mesh A at ``pose_a`` (a watertight
-    mesh; trimesh's signed distance, positive inside): an independent check of the simulator's poses."""
-    Ra, ta = pose_a
-    Rb, tb = pose_b
-    pts_world = np.asarray(vertices_b) @ np.asarray(Rb).T + tb
-    pts_a = (pts_world - ta) @ np.asarray(Ra)           # into A's frame
-    tm = trimesh.Trimesh(np.asarray(vertices_a, np.float64), np.asarray(faces_a, np.int64), process=False)
-    near = np.linalg.norm(pts_a, axis=1) <= np.linalg.norm(tm.vertices, axis=1).max() + 1e-6
-    if not near.any():
-        return 0.0
-    d = trimesh.proximity.signed_distance(tm, pts_a[near])
-    return float(max(0.0, d.max()))

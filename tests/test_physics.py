@@ -23,8 +23,8 @@ def meshes():
 @pytest.fixture(scope="module")
 def bodies(meshes, tmp_path_factory):
     cache = tmp_path_factory.mktemp("collision")
-    return [physics.Body(i, physics.convex_decomposition(m.vertices, m.faces, cache, f"obj_{i:06d}"), m.vertices)
-            for i, m in meshes.items()]
+    return [physics.Body(i, physics.convex_decomposition(m.vertices, m.faces, cache, f"obj_{i:06d}"), m.vertices,
+                         m.faces) for i, m in meshes.items()]
 
 
 def _gap_to_others(k, poses, meshes, keys) -> float:
@@ -70,10 +70,9 @@ def test_the_same_generator_gives_the_same_poses_in_another_world(bodies):
 
 
 @pytest.mark.parametrize("upright", [False, True])
-def test_on_surface_poses_rest_on_the_plane_without_overlap(meshes, bodies, upright):
-    faces = {i: m.faces for i, m in meshes.items()}
+def test_on_surface_poses_rest_on_the_plane_without_overlap(bodies, upright):
     scene = bodies * 3
-    poses = physics.place_on_surface(scene, np.random.default_rng(4), area_mm=600.0, faces=faces, upright=upright)
+    poses = physics.place_on_surface(scene, np.random.default_rng(4), area_mm=600.0, upright=upright)
     foot = []
     for b, (R, t) in zip(scene, poses):
         v = transform(b.vertices, R, t)
@@ -81,7 +80,7 @@ def test_on_surface_poses_rest_on_the_plane_without_overlap(meshes, bodies, upri
         if upright:                                                           # the mesh's z stays up
             assert np.allclose(R[:, 2], [0, 0, 1], atol=1e-12)
         else:                                                                 # one of trimesh's stable poses
-            T, _ = physics.stable_poses(b.vertices, faces[b.key])
+            T, _ = physics.stable_poses(b.vertices, b.faces)
             assert any(np.allclose(R[2], Ts[2, :3], atol=1e-9) for Ts in T)
         c = (v[:, :2].max(0) + v[:, :2].min(0)) / 2
         foot.append((c, np.linalg.norm(v[:, :2] - c, axis=1).max()))
