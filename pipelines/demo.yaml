@@ -34,7 +34,7 @@ val: {count: 100}
 test: {count: 100}
 generate: {workers: 2, scene_size: 200, shard_size: 50}
 pvnet:
-  max_steps: 1200
+  max_steps: 700
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
@@ -46,7 +46,7 @@ pvnet:
   width: 128
   net_width: 0.5
   val_every: 0
-  val_every_steps: 600
+  val_every_steps: 350
   val_images: 50
   num_workers: 0
   num_threads: 0
@@ -55,7 +55,7 @@ pvnet:
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
   zoom: {prob: 0.7, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
 innov:
-  max_steps: 140
+  max_steps: 400
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
@@ -76,7 +76,7 @@ innov:
 evaluate:
   objects: [1]
   pnp: iterative       # chosen on val: PVNet ADD(-S) 66% / AUC 0.802 against 49% / 0.735 for pnp: uncertainty
-  alpha: 0.05          # chosen on val with pnp: iterative (0.05 / 0.1 / 0.2: PVNet + Innovation 62 / 51 / 36%)
+  alpha: 0.1           # chosen on val with pnp: iterative, Innovation CNN at 400 steps (0.05 / 0.1 / 0.2: 67 / 68 / 66%)
   t_max: 12
   record_every: 2
   overlays: 4
