@@ -9,7 +9,7 @@ at 5 px, the median ADD(-S) (mm and d), the median voted-keypoint error (px at t
 the source's), the State Distance before and after refinement and ADD(-S) against rho; then the `val` curve
 (ADD(-S), AUC, field cosine, mask IoU) against training minutes from each run's metrics.jsonl, and the
 settings with the training budget. Nothing is chosen on `test`: the settings are the pipeline file's.
-Training time is given in minutes and in budget units (:mod:`innovcnn.budget`, measured at the start on a
+Training time is given in minutes and in budget units (:mod:`innovcnn.nets.budget`, measured at the start on a
 CPU); the val curve is also drawn, against units, in ``RUNS/report/val_curve.png``.
 
 ``--study``: runs folders of other recipes (each trained with ``innovcnn train`` on the same data, for the same
@@ -31,14 +31,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from datagen.cli import setup_logging  # noqa: E402
-from datagen.config import load_pipeline, to_dict  # noqa: E402
-from datagen.generate import generate  # noqa: E402
-from innovcnn.budget import cpu_model, format_budget, read_unit, recorded_unit  # noqa: E402
-from innovcnn.checkpoints import RUN_NEUTRAL_KEYS, resolve_device, run_dir  # noqa: E402
+from datagen.config.pipeline import load_pipeline, to_dict  # noqa: E402
+from datagen.run.generate import generate  # noqa: E402
 from innovcnn.config import load_sections  # noqa: E402
-from innovcnn.evaluate import evaluate_object  # noqa: E402
+from innovcnn.eval.evaluate import evaluate_object  # noqa: E402
+from innovcnn.eval.report import finish_figure, summarize  # noqa: E402
+from innovcnn.nets.budget import cpu_model, format_budget, read_unit, recorded_unit  # noqa: E402
+from innovcnn.nets.checkpoints import RUN_NEUTRAL_KEYS, resolve_device, run_dir  # noqa: E402
 from innovcnn.pipeline import evaluate_stage, object_ids, runs_root, train_stage  # noqa: E402
-from innovcnn.report import finish_figure, summarize  # noqa: E402
 
 
 def _f(v, nd=2):

@@ -25,8 +25,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from datagen.config import load_pipeline  # noqa: E402
-from datagen.generate import generate  # noqa: E402
+from datagen.config.pipeline import load_pipeline  # noqa: E402
+from datagen.run.generate import generate  # noqa: E402
 
 
 def bare_chunk(cfg, obj_id: int, n: int, seed: int, threads: int) -> int:
@@ -35,8 +35,8 @@ def bare_chunk(cfg, obj_id: int, n: int, seed: int, threads: int) -> int:
     import cv2
     import numpy as np
 
-    from datagen.context import get_context
-    from datagen.lighting import sample_lighting
+    from datagen.render.context import get_context
+    from datagen.render.lighting import sample_lighting
     ctx = get_context(cfg)
     rend = ctx.renderer
     rng = np.random.default_rng(seed)

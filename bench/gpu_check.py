@@ -31,7 +31,7 @@ def run(cmd: list[str], timeout: int) -> str:
 
 
 def gl_renderer() -> str:
-    from datagen.render import Renderer  # noqa: F401  (sets up the platform)
+    from datagen.render.renderer import Renderer  # noqa: F401  (sets up the platform)
     try:
         import pyrender
         from OpenGL import GL
@@ -52,10 +52,10 @@ def main():
     import torch
 
     from datagen.cli import setup_logging
-    from datagen.config import load_pipeline
-    from datagen.generate import generate
+    from datagen.config.pipeline import load_pipeline
+    from datagen.run.generate import generate
     from innovcnn.config import load_sections
-    from innovcnn.train import train
+    from innovcnn.train.loop import train
 
     setup_logging(-1)
     rows = []

@@ -27,9 +27,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from datagen.cli import setup_logging  # noqa: E402
-from datagen.config import load_pipeline  # noqa: E402
-from datagen.generate import generate  # noqa: E402
-from innovcnn.checkpoints import load_checkpoint  # noqa: E402
+from datagen.config.pipeline import load_pipeline  # noqa: E402
+from datagen.run.generate import generate  # noqa: E402
+from innovcnn.nets.checkpoints import load_checkpoint  # noqa: E402
 from innovcnn.pipeline import evaluate_stage, runs_root, train_stage  # noqa: E402
 
 STEPS = {"max_steps": 20, "batch_size": 4, "height": 48, "width": 64, "net_width": 0.25, "num_workers": 0,

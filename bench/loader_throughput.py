@@ -7,7 +7,7 @@ and targets (mask, 18-channel vector field), through torch's DataLoader.
 Prints the figures for num_workers=0 (one process) and num_workers=W (default 2): wall-clock samples/s,
 and samples per CPU-second of the loading processes (meaningful on a shared machine), and a per-stage CPU
 breakdown in the main process. The target is >= 250 samples/s per core. Then the trainer's own loader
-(``innovcnn.loader.BatchLoader``: batches collated in persistent workers, uint8 masks, no vector field, which the
+(``innovcnn.train.loader.BatchLoader``: batches collated in persistent workers, uint8 masks, no vector field, which the
 trainer computes on its device) against torch's default collation of full samples (with the field): samples/s
 in all and per worker, per worker CPU-second, and the bytes a batch carries from the workers to the trainer.
 """
@@ -32,8 +32,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
 from datagen.targets import vector_field  # noqa: E402
-from innovcnn.augment import AugmentConfig, augment  # noqa: E402
-from innovcnn.data import PoseDataset, read_image, read_mask, worker_init_fn  # noqa: E402
+from innovcnn.config import AugmentConfig  # noqa: E402
+from innovcnn.data.augment import augment  # noqa: E402
+from innovcnn.data.dataset import PoseDataset, read_image, read_mask, worker_init_fn  # noqa: E402
 from innovcnn.fields import vector_field_torch  # noqa: E402
 
 
@@ -109,7 +110,7 @@ def _proc_cpu(pids) -> float:
 def _trainer_loader_rate(ds: PoseDataset, workers: int, batch: int, samples: int) -> tuple[float, float, int]:
     """(wall-clock samples/s, samples per worker CPU-second, bytes a batch) of the trainer's loader over
     ``samples`` samples, after one warm-up epoch (workers started, page cache warm)."""
-    from innovcnn.loader import BatchLoader, epoch_batches
+    from innovcnn.train.loader import BatchLoader, epoch_batches
     ds.with_vertex = False
     loader = BatchLoader(ds, workers, pin=False)
     nb = max(1, samples // batch)

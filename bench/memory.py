@@ -42,12 +42,12 @@ def rss_mb() -> float:
 def child(args) -> None:
     import numpy as np
 
-    from datagen import scenes
-    from datagen.config import load_pipeline
-    from datagen.context import get_context
-    from datagen.gl import RENDERERS
-    from datagen.shards import image_rng
-    from datagen.writer import make_scene_dirs, write_frame
+    from datagen.bop.writer import make_scene_dirs, write_frame
+    from datagen.config.pipeline import load_pipeline
+    from datagen.render import scenes
+    from datagen.render.context import get_context
+    from datagen.render.gl import RENDERERS
+    from datagen.run.shards import image_rng
 
     cfg = load_pipeline(args.pipeline)
     cfg.render.platform = args.child

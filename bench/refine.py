@@ -13,8 +13,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from innovcnn.infer.refine import network_innovation, refine  # noqa: E402
 from innovcnn.nets.innovation import InnovationCNN  # noqa: E402
-from innovcnn.refine import network_innovation, refine  # noqa: E402
 
 
 def main():

@@ -12,7 +12,7 @@ on a small synthetic 640x480 JPEG dataset (tests/bop_fixture.py) for ``--trainer
 ``log_every: 1``; ms per step is the training clock between step 6 and the last (validation off), and "waits
 for data" is the part of it the step spent waiting for its batch. Every row uses the threads the trainer's
 ``num_threads: 0`` gives (the cores less the loader's workers). The budget unit is the fixed-batch eager fp32
-channels_last step at 96x128, half width, batch 16 (:mod:`innovcnn.budget`).
+channels_last step at 96x128, half width, batch 16 (:mod:`innovcnn.nets.budget`).
 """
 from __future__ import annotations
 
@@ -30,15 +30,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from datagen.config import load_pipeline  # noqa: E402
-from innovcnn.budget import available_cores, cpu_model, measure_unit_ms, resolve_threads  # noqa: E402
+from datagen.config.pipeline import load_pipeline  # noqa: E402
 from innovcnn.config import load_sections  # noqa: E402
-from innovcnn.losses import innovation_loss, pvnet_loss  # noqa: E402
+from innovcnn.nets.budget import available_cores, cpu_model, measure_unit_ms, resolve_threads  # noqa: E402
 from innovcnn.nets.innovation import InnovationCNN  # noqa: E402
+from innovcnn.nets.losses import innovation_loss, pvnet_loss  # noqa: E402
+from innovcnn.nets.precision import cpu_has_bf16, resolve_precision  # noqa: E402
 from innovcnn.nets.pvnet import PVNet  # noqa: E402
-from innovcnn.precision import cpu_has_bf16, resolve_precision  # noqa: E402
-from innovcnn.steps import backward_step  # noqa: E402
-from innovcnn.train import train  # noqa: E402
+from innovcnn.train.loop import train  # noqa: E402
+from innovcnn.train.steps import backward_step  # noqa: E402
 
 SIZES = {"demo": ROOT / "pipelines" / "demo.yaml", "accuracy": ROOT / "pipelines" / "accuracy.yaml"}
 

@@ -12,7 +12,7 @@ import logging
 import sys
 from pathlib import Path
 
-from .splits import SPLITS, TRAINING_SPLITS
+from .config.splits import SPLITS, TRAINING_SPLITS
 
 __all__ = ["main", "build_parser", "setup_logging", "run_cli"]
 
@@ -58,14 +58,15 @@ def run_cli(prog: str, fn, args, extra_errors: tuple = ()) -> int:
 
 
 def cmd_keypoints(args) -> int:
-    from . import keypoints, mesh
+    from . import keypoints
+    from .models import mesh
     m = mesh.load_mesh(args.mesh, units=args.units, texture=None)
     try:
         kp = keypoints.keypoints_json(m.vertices, args.num_fps, not args.no_center, source=args.mesh)
     except keypoints.KeypointError as exc:
         raise exc.with_hint("lower --num-fps or use a mesh with more vertices") from None
     if args.out:
-        from .bop import write_json_atomic
+        from .bop.format import write_json_atomic
         write_json_atomic(args.out, kp)
     if args.json or not args.out:
         if args.json:
@@ -80,8 +81,8 @@ def cmd_keypoints(args) -> int:
 
 
 def load_config_with_flags(args):
-    from .config import load_pipeline, override
-    from .validation import validate
+    from .config.pipeline import load_pipeline, override
+    from .config.validation import validate
     cfg = load_pipeline(args.pipeline)
     out = getattr(args, "out", None)
     override(cfg, **{"output": str(Path(out).resolve()) if out else None, "seed": getattr(args, "seed", None),
@@ -95,7 +96,7 @@ def load_config_with_flags(args):
 
 
 def cmd_generate(args) -> int:
-    from .generate import generate
+    from .run.generate import generate
     cfg = load_config_with_flags(args)
     summary = generate(cfg, out=cfg.output, objects=args.objects, resume=args.resume, overwrite=args.overwrite,
                        progress=not args.quiet, dask_timeout_s=args.scheduler_timeout)
@@ -104,14 +105,14 @@ def cmd_generate(args) -> int:
 
 
 def cmd_examples(args) -> int:
-    from .examples import copy_examples
+    from .tools.examples import copy_examples
     for d in copy_examples(args.dest):
         print(d)
     return 0
 
 
 def cmd_inspect(args) -> int:
-    from .inspection import SHEET_NAME, inspect_dataset
+    from .tools.inspection import SHEET_NAME, inspect_dataset
     sheet = args.sheet or (Path(args.out) / SHEET_NAME if args.out else None)
     report = inspect_dataset(args.dir, sheet=sheet, samples=args.samples, verify=args.verify)
     print(json.dumps(report, indent=1))
@@ -124,7 +125,7 @@ def cmd_inspect(args) -> int:
 
 
 def cmd_export_pvnet(args) -> int:
-    from .export import export_pvnet
+    from .tools.export import export_pvnet
     n = export_pvnet(args.dir, args.object, args.out, splits=args.splits)
     print(json.dumps({"exported": n, "out": str(args.out)}))
     return 0

@@ -18,7 +18,7 @@ def _expected() -> tuple:
 
 
 def _load(args):
-    from datagen.config import load_pipeline, override
+    from datagen.config.pipeline import load_pipeline, override
     cfg = load_pipeline(args.pipeline)
     if getattr(args, "data", None):
         override(cfg, output=str(Path(args.data).resolve()))

@@ -13,15 +13,57 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal, NamedTuple
 
-from datagen.config import ConfigError, PipelineConfig, from_dict, resolve_path
+from datagen.config.pipeline import ConfigError, PipelineConfig, from_dict, resolve_path
 
-from .augment import AugmentConfig
-from .sources import parse_train_sources, setting_path
+__all__ = ["AugmentConfig", "PVNetTrainConfig", "InnovTrainConfig", "EvaluateConfig", "ZoomConfig", "Sections",
+           "load_sections", "check_training", "min_visib", "learning_rate", "setting_path", "parse_train_sources"]
 
-__all__ = ["PVNetTrainConfig", "InnovTrainConfig", "EvaluateConfig", "ZoomConfig", "Sections", "load_sections",
-           "check_training", "min_visib", "learning_rate"]
+
+@dataclass
+class AugmentConfig:
+    """Augmentation settings (clean-pvnet's defaults, blur restated at the training resolution).
+
+    enable: off means resize only (through the same affine).
+    scale: [min, max] zoom factor about the object's centre.
+    rotation_deg: in-plane rotation about the object's centre, uniform in [-rotation_deg, rotation_deg].
+    crop: random crop offset (the object's centre lands anywhere in the output window, subject to
+        ``min_visible``); off: the object stays where rotation and scale leave it.
+    min_visible: fraction of the visible-mask pixels that must stay inside the output (crop only).
+    brightness, contrast, saturation: factors drawn from [1 - v, 1 + v] (torchvision ``ColorJitter``).
+    hue: shift drawn from [-hue, hue] in turns (0.5 = 180 degrees).
+    blur_prob: chance of a Gaussian blur; blur_sigma: [min, max] sigma in output pixels.
+    """
+    enable: bool = True
+    scale: list = field(default_factory=lambda: [0.8, 1.2])
+    rotation_deg: float = 30.0
+    crop: bool = True
+    min_visible: float = 0.8
+    brightness: float = 0.1
+    contrast: float = 0.1
+    saturation: float = 0.05
+    hue: float = 0.05
+    blur_prob: float = 0.5
+    blur_sigma: list = field(default_factory=lambda: [0.5, 1.0])
+
+    def __post_init__(self):
+        if len(self.scale) != 2 or not 0 < self.scale[0] <= self.scale[1]:
+            raise ValueError(f"augment.scale must be [min, max] with 0 < min <= max, got {self.scale!r}")
+        if not 0 <= self.rotation_deg <= 180:
+            raise ValueError(f"augment.rotation_deg must be in [0, 180], got {self.rotation_deg!r}")
+        if not 0 <= self.min_visible <= 1:
+            raise ValueError(f"augment.min_visible must be in [0, 1], got {self.min_visible!r}")
+        for key in ("brightness", "contrast", "saturation"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"augment.{key} must be >= 0, got {getattr(self, key)!r}")
+        if not 0 <= self.hue <= 0.5:
+            raise ValueError(f"augment.hue must be in [0, 0.5], got {self.hue!r}")
+        if not 0 <= self.blur_prob <= 1:
+            raise ValueError(f"augment.blur_prob must be in [0, 1], got {self.blur_prob!r}")
+        if len(self.blur_sigma) != 2 or not 0 < self.blur_sigma[0] <= self.blur_sigma[1]:
+            raise ValueError(f"augment.blur_sigma must be [min, max] with 0 < min <= max, got {self.blur_sigma!r}")
 
 
 @dataclass
@@ -125,6 +167,55 @@ class EvaluateConfig:
     image_lists: dict = field(default_factory=dict)   # obj_id -> text file of the image ids scored (LINEMOD splits)
     precision: Literal["auto", "fp32", "bf16", "fp16"] = "auto"   # of the networks at test time
     zoom: bool = True                  # the zoomed second pass when the PVNet was trained with zoom.prob > 0
+
+
+_SOURCE_KEYS = ("root", "split", "weight", "image_lists")
+
+
+def setting_path(base_dir: str | Path, p: str) -> str:
+    """A path from a pipeline file (``~`` expanded, relative to the file's folder ``base_dir``), resolved."""
+    q = Path(p).expanduser()
+    return str((q if q.is_absolute() else Path(base_dir) / q).resolve())
+
+
+def parse_train_sources(raw, base_dir: str | Path, where: str, key: str) -> list[dict]:
+    """Check a ``train_sources`` list from a pipeline file and resolve its roots against ``base_dir``.
+
+    Returns plain dicts ``{root (absolute str or None), split, weight}`` (what the config holds).
+    Raises ConfigError naming ``where`` and ``key[i].field``."""
+    if raw in (None, []):
+        return []
+    if not isinstance(raw, list):
+        raise ConfigError(f"{where}: '{key}' must be a list of {{root, split, weight}}, got {type(raw).__name__}")
+    out = []
+    for i, item in enumerate(raw):
+        k = f"{key}[{i}]"
+        if not isinstance(item, dict):
+            raise ConfigError(f"{where}: '{k}' must be a mapping {{root, split, weight}}, got {item!r}")
+        extra = sorted(set(item) - set(_SOURCE_KEYS))
+        if extra:
+            raise ConfigError(f"{where}: '{k}': unknown key(s) {', '.join(map(str, extra))} "
+                              f"(allowed: {', '.join(_SOURCE_KEYS)})")
+        split = item.get("split")
+        if not isinstance(split, str) or not split or "/" in split or split in (".", ".."):
+            raise ConfigError(f"{where}: '{k}.split' must be the name of a split folder, got {split!r}")
+        weight = item.get("weight", 1.0)
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not weight > 0 \
+                or weight == float("inf"):
+            raise ConfigError(f"{where}: '{k}.weight' must be a positive number, got {weight!r}")
+        root = item.get("root")
+        if root is not None:
+            if not isinstance(root, str) or not root:
+                raise ConfigError(f"{where}: '{k}.root' must be a folder path, got {root!r}")
+            root = setting_path(base_dir, root)
+        lists = item.get("image_lists") or {}
+        if not isinstance(lists, dict) or any(isinstance(o, bool) or not str(o).isdigit() or not isinstance(f, str)
+                                              for o, f in lists.items()):
+            raise ConfigError(f"{where}: '{k}.image_lists' must map object ids to files, got {lists!r}")
+        lists = {int(o): setting_path(base_dir, f) for o, f in lists.items()}
+        out.append({"root": root, "split": split, "weight": float(weight),
+                    **({"image_lists": lists} if lists else {})})
+    return out
 
 
 def _check_evaluate_data(ev: EvaluateConfig, base_dir: str, where: str) -> None:

@@ -20,13 +20,13 @@ from pathlib import Path
 
 import yaml
 
-from datagen.config import PipelineConfig, to_dict
-from datagen.files import atomic_write_text
+from datagen.bop.files import atomic_write_text
+from datagen.config.pipeline import PipelineConfig, to_dict
 
-from .checkpoints import config_differences, data_digest, file_digest, run_dir, run_lock
 from .config import Sections, load_sections
 from .errors import EvaluationError, TrainError
-from .train import train
+from .nets.checkpoints import config_differences, data_digest, file_digest, run_dir, run_lock
+from .train.loop import train
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +123,7 @@ def clear_run(rdir: Path) -> None:
 
 def check_run_matches(rdir: Path, tc, data: Path, pvnet_ckpt: Path | None = None) -> None:
     """Refuse a finished run whose settings or data differ from ``tc`` and ``data`` (the keys that change the
-    model: everything but :data:`innovcnn.checkpoints.RUN_NEUTRAL_KEYS`), or, with ``pvnet_ckpt``, that was trained
+    model: everything but :data:`innovcnn.nets.checkpoints.RUN_NEUTRAL_KEYS`), or, with ``pvnet_ckpt``, that was trained
     on another PVNet than that checkpoint holds now (an Innovation run), naming the keys and the way out."""
     cfg_file = rdir / "config.yaml"
     try:
@@ -154,8 +154,8 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
     runs folder). ``bop_results``: a folder for the BOP19 CSVs of PVNet (``pvnet_DATASET-SPLIT.csv``) and
     PVNet + Innovation (``pvnet-innov_...``); DATASET defaults to the data folder's name."""
     from .config import min_visib
-    from .evaluate import evaluate_object
-    from .report import write_report
+    from .eval.evaluate import evaluate_object
+    from .eval.report import write_report
     pv, inn, ev = sections or load_sections(cfg, where)
     train_data = data
     if ev.data is not None:                    # a real test set, not the generated one
@@ -194,7 +194,7 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
         made_from[str(oid)] = {"pvnet": {"path": str(pp), "sha1": file_digest(pp)},   # what the figures are of
                                **({"innov": {"path": str(ip), "sha1": file_digest(ip)}} if ip is not None else {})}
         results.append(res)
-    from .budget import read_unit, with_units
+    from .nets.budget import read_unit, with_units
     unit = read_unit(runs)
     for r in results:                          # the training budget beside every figure, in units where known
         r["budget"] = {k: with_units(b, unit) for k, b in (r.get("budget") or {}).items()}
@@ -209,7 +209,7 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
                 **(extra_settings or {})}
     rep = write_report(results, report_dir, settings, names)
     if bop_results is not None:
-        from .bop_results import result_name, rows_from_evaluation, write_bop19_csv
+        from .eval.bop_results import result_name, rows_from_evaluation, write_bop19_csv
         files = []
         for model, method in (("pvnet", "pvnet"), ("innov", "pvnet-innov")):
             if any(r.get(model) for r in results):
@@ -238,11 +238,11 @@ def ablation_stage(cfg: PipelineConfig, data: Path, runs: Path, where: str = "<p
     set of overrides of ``innov``, e.g. ``no_autoencoder: {autoencoder: false}``) beside the pipeline's own
     settings, all with the same PVNet and data, scored by the mean ADD(-S) over the evaluated objects (of the
     final model). Writes ``RUNS/report/ablation.{md,json}``."""
-    from datagen.config import ConfigError, from_dict
+    from datagen.config.pipeline import ConfigError, from_dict
 
     from .config import InnovTrainConfig, check_training
-    from .evaluate import evaluate_object
-    from .report import ablation_markdown, summarize
+    from .eval.evaluate import evaluate_object
+    from .eval.report import ablation_markdown, summarize
     if not cfg.ablation:
         raise ConfigError(f"{where}: no 'ablation' section (variant name -> overrides of 'innov')")
     _, inn, ev = load_sections(cfg, where)
@@ -297,19 +297,19 @@ def _ddp_wait_group(device: str):
 
     import torch.distributed as dist
 
-    from .checkpoints import resolve_device
-    from .loader import init_distributed
+    from .nets.checkpoints import resolve_device
+    from .train.loader import init_distributed
     rank, _, _ = init_distributed(resolve_device(device))
     return rank, dist.new_group(backend="gloo", timeout=timedelta(hours=48))
 
 
 def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, progress: bool = True) -> dict:
     """generate -> train PVNet -> train Innovation -> evaluate, each resuming; on a CPU the budget unit first
-    (:func:`innovcnn.budget.recorded_unit`), so that the report gives training budgets in units."""
-    from datagen.generate import generate
+    (:func:`innovcnn.nets.budget.recorded_unit`), so that the report gives training budgets in units."""
+    from datagen.run.generate import generate
 
-    from .budget import recorded_unit
-    from .checkpoints import resolve_device
+    from .nets.budget import recorded_unit
+    from .nets.checkpoints import resolve_device
     sections = load_sections(cfg, where)            # fail on a bad section before hours of generation
     pv = sections.pvnet
     data = Path(cfg.output)

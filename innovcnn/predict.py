@@ -4,7 +4,7 @@
 and the object's model (``models/``, ``keypoints.json``) from the dataset the models were trained on. Calling
 it on an (H, W, 3) uint8 RGB image with its camera K (3, 3) returns one estimate per object: the image is
 brought to the networks' input size by the extent-preserving resize (K follows as ``A @ K``), then the
-evaluation's own inference chain (:class:`innovcnn.inference.Inference`) runs: PVNet (with its zoomed second pass
+evaluation's own inference chain (:class:`innovcnn.infer.inference.Inference`) runs: PVNet (with its zoomed second pass
 when trained for it), the Innovation CNN's refinement of the field (Algorithm 1) unless ``refine=False``, voting
 and PnP. Images read from files go through the evaluation's own decoding (:meth:`Predictor.predict_file`), so a
 test image gives the pose ``innovcnn evaluate`` gives.
@@ -30,15 +30,15 @@ import cv2
 import numpy as np
 import torch
 
-from .augment import resize_affine, transform_points, warp_image
-from .bop_results import format_bop19_csv
-from .checkpoints import run_dir
 from .config import EvaluateConfig
-from .data import DatasetError, jpeg_reduction, normalize_image, read_image
+from .data.augment import resize_affine, transform_points, warp_image
+from .data.dataset import DatasetError, jpeg_reduction, normalize_image, read_image
 from .errors import EvaluationError
-from .evaluate import load_object_model
-from .inference import Inference, load_models
-from .report import encode_png, write_file
+from .eval.bop_results import format_bop19_csv
+from .eval.evaluate import load_object_model
+from .eval.report import encode_png, write_file
+from .infer.inference import Inference, load_models
+from .nets.checkpoints import run_dir
 
 log = logging.getLogger(__name__)
 
@@ -198,7 +198,7 @@ def draw_prediction(image: np.ndarray, K: np.ndarray, estimates: list, objects: 
     """BGR overlay at the image's own resolution: each estimate's projected 3D box (blue) and voted
     keypoints (crosses)."""
     from datagen.geometry import project_points
-    from datagen.inspection import box_corners, draw_box
+    from datagen.tools.inspection import box_corners, draw_box
     img = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
     lw = max(1, round(img.shape[0] / 240))
     for e in estimates:
@@ -237,7 +237,7 @@ def predict_images(pred: Predictor, images: list, K: np.ndarray, out: str | Path
 
 def _predict_into(pred: Predictor, images: list, K: np.ndarray, out: Path, staging: Path, strict: bool) -> tuple:
     """Predict ``images`` in order, each overlay written into ``staging``/overlays (errors name its place in
-    ``out``). A bad image (:class:`~innovcnn.data.DatasetError`: missing, empty, undecodable) gives one warning
+    ``out``). A bad image (:class:`~innovcnn.data.dataset.DatasetError`: missing, empty, undecodable) gives one warning
     naming it and is skipped, or is raised with ``strict``. Returns (jsonl records, BOP19 rows, skipped paths)."""
     recs, rows, skipped = [], [], []
     for im_id, path in enumerate(images):

@@ -2,7 +2,7 @@
 # split, sized for a 2-core CPU. One object trained (the other two are in every test image as occluders and
 # in the fused training images); objects nearer the camera than LINEMOD, an elevation band, every azimuth and
 # in-plane angle: the harder problem next to pipelines/demo.yaml. The budget: at most 13,000 budget units of
-# PVNet training (120 minutes where the unit takes 550 ms; innovcnn.budget), on both cores (num_threads 0,
+# PVNet training (120 minutes where the unit takes 550 ms; innovcnn.nets.budget), on both cores (num_threads 0,
 # the loader's prefetch thread). The recipe is the demo's learning-efficiency study's choice on `val` (the L1
 # field loss, loss_beta 0, against smooth-L1; README, "The demo"), with clean-pvnet's loss normalisation over
 # the batch (loss_norm: batch, chosen on this problem's `val` in session 4: final val AUC 0.303 against 0.271),

@@ -13,7 +13,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datagen.bop import camera_entry, gt_entry, mask_path, mask_visib_path, rgb_path, scene_dir, write_json_atomic
+from datagen.bop.format import (
+    camera_entry,
+    gt_entry,
+    mask_path,
+    mask_visib_path,
+    rgb_path,
+    scene_dir,
+    write_json_atomic,
+)
 
 __all__ = ["LINEMOD_K", "write_tiny_bop", "box_corners"]
 
@@ -194,7 +202,7 @@ def write_downloaded_bop(root, seed: int = 0, n_images: int = 4, size: tuple[int
 
     Returns {"root", "targets": [(scene_id, im_id, obj_id)] listed in the targets file, "low": (scene_id,
     im_id, inst) the 0.05 instance}."""
-    from datagen.bop import load_json
+    from datagen.bop.format import load_json
     root = Path(root)
     common = dict(size=size, obj_ids=(1, 2), seed=seed, rgb_ext="png", with_scene_kpts=False, instances=(1, 2, 1))
     write_tiny_bop(root, n_images=n_images, split="train", scene_id=0, **common)

@@ -3,7 +3,7 @@ from pathlib import Path
 
 import yaml
 
-from datagen.config import load_pipeline
+from datagen.config.pipeline import load_pipeline
 
 ROOT = Path(__file__).resolve().parents[1]
 OBJECTS = [

@@ -6,8 +6,8 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from datagen.assets import DEMO_OBJECTS, TEXTURE_SIZE, build_object, grid_surface, make_demo_assets
-from datagen.mesh import diameter, load_mesh
+from datagen.models.assets import DEMO_OBJECTS, TEXTURE_SIZE, build_object, grid_surface, make_demo_assets
+from datagen.models.mesh import diameter, load_mesh
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 
@@ -78,7 +78,7 @@ def test_shipped_object_loads_textured_and_sized(meshes, obj):
     colours = np.unique(mesh.texture.reshape(-1, 3) // 32, axis=0)
     assert len(colours) > 40
     # the surface the texture is sampled on differs from place to place: colours at the vertices vary
-    from datagen.mesh import sample_texture
+    from datagen.models.mesh import sample_texture
     assert sample_texture(mesh.texture, mesh.uv).std(axis=0).min() > 0.08
 
 

@@ -1,12 +1,12 @@
-"""innovcnn.augment: the affine convention, keypoints following image content, mask/image alignment,
+"""innovcnn.data.augment: the affine convention, keypoints following image content, mask/image alignment,
 reduced-size decoding, crop visibility, photometric jitter."""
 
 import cv2
 import numpy as np
 import pytest
 
-from innovcnn.augment import (
-    AugmentConfig,
+from innovcnn.config import AugmentConfig
+from innovcnn.data.augment import (
     augment,
     color_jitter,
     reduced_grid,

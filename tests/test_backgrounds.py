@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen.backgrounds import (
+from datagen.scene.backgrounds import (
     BackgroundError,
     FolderBackgrounds,
     ProceduralBackgrounds,
@@ -128,7 +128,7 @@ def test_corrupt_file_skipped_once_and_counted(tmp_path, caplog):
     write_rgb(tmp_path / "c.jpg", solid(48, 64, (200, 10, 10)))
     (tmp_path / "b.jpg").write_bytes(b"\xff\xd8\xff\xe0 this is not a jpeg" + bytes(range(256)))
     src = FolderBackgrounds(tmp_path, W, H)
-    with caplog.at_level(logging.WARNING, logger="datagen.backgrounds"):
+    with caplog.at_level(logging.WARNING, logger="datagen.scene.backgrounds"):
         outs = [src.sample(np.random.default_rng(s)) for s in range(40)]
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and "b.jpg" in warnings[0].getMessage()

@@ -1,4 +1,4 @@
-"""datagen.blend: pasting a placed cut-out into the output image. The photometric variety (brightness, contrast,
+"""datagen.fusion.blend: pasting a placed cut-out into the output image. The photometric variety (brightness, contrast,
 hue rotation about the grey axis, noise), the blend modes (none, gaussian, box, motion, poisson) on tiny images
 with known answers, and Poisson image editing (``poisson_blend``) against its own discrete equations.
 
@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen.blend import POISSON_MARGIN, paste, poisson_blend
-from datagen.config import FuseConfig
-from datagen.fusion_source import ComposeError, Cutout, SourceInstance
-from datagen.placement import place_cutout
-from datagen.validation import BLEND_MODES
+from datagen.config.pipeline import FuseConfig
+from datagen.config.validation import BLEND_MODES
+from datagen.fusion.blend import POISSON_MARGIN, paste, poisson_blend
+from datagen.fusion.placement import place_cutout
+from datagen.fusion.source import ComposeError, Cutout, SourceInstance
 
 HS, WS = 64, 80
 PLAIN = dict(brightness=0.0, contrast=0.0, hue_deg=0.0, noise_std=0.0)

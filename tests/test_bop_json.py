@@ -3,7 +3,7 @@ import json
 
 import numpy as np
 
-from datagen.bop import dump_json
+from datagen.bop.format import dump_json
 
 
 def test_dump_json_round_trip_and_order():

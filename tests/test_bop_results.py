@@ -8,12 +8,12 @@ import pytest
 import yaml
 from bop_fixture import write_tiny_bop
 
-from innovcnn.bop_results import BopResultsError, read_bop19_csv, result_name, write_bop19_csv
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.config import PVNetTrainConfig
-from innovcnn.evaluate import load_object_model
+from innovcnn.eval.bop_results import BopResultsError, read_bop19_csv, result_name, write_bop19_csv
+from innovcnn.eval.evaluate import load_object_model
 from innovcnn.metrics import add, add_correct
-from innovcnn.train import train
+from innovcnn.train.loop import train
 
 
 def test_result_name_follows_the_toolkit():

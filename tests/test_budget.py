@@ -9,12 +9,12 @@ import pytest
 import torch
 from bop_fixture import write_tiny_bop
 
-from innovcnn import budget as B
 from innovcnn.config import EvaluateConfig, PVNetTrainConfig
-from innovcnn.evaluate import evaluate_object
-from innovcnn.loader import _prefetched
-from innovcnn.report import write_report
-from innovcnn.train import train
+from innovcnn.eval.evaluate import evaluate_object
+from innovcnn.eval.report import write_report
+from innovcnn.nets import budget as B
+from innovcnn.train.loader import _prefetched
+from innovcnn.train.loop import train
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,8 @@ import pytest
 import torch
 from gen_fixture import OBJECTS, small_config
 
-from datagen import bop
-from datagen.generate import generate
+from datagen.bop import format as bop
+from datagen.run.generate import generate
 from datagen.targets import vector_field
 from innovcnn.metrics import add
 from innovcnn.pnp import solve_pnp
@@ -22,7 +22,7 @@ def test_render_field_vote_pnp_recovers_pose(tmp_path):
     root = tmp_path / "d"
     info = bop.load_models_info(root / "models" / "models_info.json")
     kp3 = bop.load_keypoints(root / "keypoints.json")
-    from datagen.mesh import load_mesh
+    from datagen.models.mesh import load_mesh
     worst = {}
     for oid in (1, 2, 3):
         pts = load_mesh(root / "models" / f"obj_{oid:06d}.ply", units="mm").vertices

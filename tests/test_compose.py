@@ -1,4 +1,4 @@
-"""Cut-and-paste fusion (datagen.compose): exact poses and masks, exact occlusion, the cut-out sources,
+"""Cut-and-paste fusion (datagen.fusion.compose): exact poses and masks, exact occlusion, the cut-out sources,
 blending, determinism, and bad input.
 
 Most tests fuse from a synthetic BOP split written here (disc-shaped cut-outs at known poses, no GL): the
@@ -17,19 +17,21 @@ import scipy.sparse
 import scipy.sparse.linalg
 import trimesh
 
-from datagen import bop, context, writer
-from datagen.backgrounds import ProceduralBackgrounds
-from datagen.blend import POISSON_MARGIN, poisson_blend
-from datagen.compose import fuse, fused_frame
-from datagen.config import LINEMOD_K, ConfigError, FuseConfig, PipelineConfig, from_dict
+from datagen.bop import format as bop
+from datagen.bop import writer
+from datagen.config.pipeline import LINEMOD_K, ConfigError, FuseConfig, PipelineConfig, from_dict
+from datagen.config.validation import BLEND_MODES, check_fuse_config
 from datagen.frame import Frame, Instance
-from datagen.fusion_source import ComposeError, SourcePool, get_pool
-from datagen.generate import generate
+from datagen.fusion.blend import POISSON_MARGIN, poisson_blend
+from datagen.fusion.compose import fuse, fused_frame
+from datagen.fusion.placement import place_cutout
+from datagen.fusion.source import ComposeError, SourcePool, get_pool
 from datagen.geometry import bbox_obj, project_points
-from datagen.placement import place_cutout
-from datagen.poses import random_rotation_within
-from datagen.shards import image_rng
-from datagen.validation import BLEND_MODES, check_fuse_config
+from datagen.render import context
+from datagen.run.generate import generate
+from datagen.run.shards import image_rng
+from datagen.scene.backgrounds import ProceduralBackgrounds
+from datagen.scene.poses import random_rotation_within
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = sorted((ROOT / "assets" / "objects").glob("demo_0*.obj"))[:3]
@@ -607,7 +609,7 @@ def test_bad_fuse_settings_fail_when_the_pipeline_loads(tmp_path):
     """The fusion settings are checked with the rest of the file, before anything is generated, naming it."""
     from gen_fixture import small_pipeline
 
-    from datagen.config import load_pipeline
+    from datagen.config.pipeline import load_pipeline
     p = small_pipeline(tmp_path, fused=4, train_fuse={"blending": ["feather"]})
     with pytest.raises(ConfigError, match=rf"{p}: 'train_fuse.blending': unknown blending mode\(s\) \['feather'\]"):
         load_pipeline(p)

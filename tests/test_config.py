@@ -5,8 +5,8 @@ import sys
 import pytest
 import yaml
 
-from datagen.config import ConfigError, PipelineConfig, from_dict, load_pipeline, override, to_dict
-from datagen.validation import validate
+from datagen.config.pipeline import ConfigError, PipelineConfig, from_dict, load_pipeline, override, to_dict
+from datagen.config.validation import validate
 
 BASE = {"objects": [{"id": 1, "mesh": "obj.ply", "units": "mm"}]}
 
@@ -87,7 +87,7 @@ def test_lighting_ranges_are_checked_when_the_pipeline_loads(tmp_path):
     import pytest
     from gen_fixture import small_pipeline
 
-    from datagen.config import ConfigError, check_range, load_pipeline
+    from datagen.config.pipeline import ConfigError, check_range, load_pipeline
     p = small_pipeline(tmp_path, render={"lighting": {"num_lights": [1, 2.5]}})
     with pytest.raises(ConfigError, match=rf"^{p}: 'render.lighting.num_lights' must be \[min, max\] of whole "
                                           r"numbers with 0 <= min <= max <= 4, got \[1, 2.5\]$"):

@@ -1,4 +1,4 @@
-"""innovcnn.data.PoseDataset on tiny synthetic BOP datasets (tests/bop_fixture.py), and the vector-field
+"""innovcnn.data.dataset.PoseDataset on tiny synthetic BOP datasets (tests/bop_fixture.py), and the vector-field
 target (datagen.targets, innovcnn.fields) against a plain loop."""
 
 import json
@@ -15,8 +15,8 @@ from bop_fixture import LINEMOD_K, write_tiny_bop
 from torch.utils.data import DataLoader
 
 from datagen.targets import vector_field
-from innovcnn.augment import AugmentConfig
-from innovcnn.data import IMAGENET_MEAN, IMAGENET_STD, DatasetError, PoseDataset
+from innovcnn.config import AugmentConfig
+from innovcnn.data.dataset import IMAGENET_MEAN, IMAGENET_STD, DatasetError, PoseDataset
 from innovcnn.fields import vector_field_torch
 
 GEOM_ONLY = dict(brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0, blur_prob=0.0)

@@ -1,4 +1,4 @@
-"""datagen.dataset_files: the dataset-level files (``dataset.yaml``, ``camera.json``, ``keypoints.json``,
+"""datagen.run.dataset_files: the dataset-level files (``dataset.yaml``, ``camera.json``, ``keypoints.json``,
 ``models/``; docs/design.md, "Dataset layout") and the output folder's preparation for a new run, a resume or an
 overwrite. A 60 x 40 x 20 mm box (8 vertices) is the object: its diameter, extent and keypoints are known."""
 import logging
@@ -9,9 +9,10 @@ import pytest
 import trimesh
 import yaml
 
-from datagen import bop
-from datagen.config import PipelineConfig, from_dict
-from datagen.dataset_files import (
+from datagen.bop import format as bop
+from datagen.bop.runlock import RUN_FILE, GenerationError
+from datagen.config.pipeline import PipelineConfig, from_dict
+from datagen.run.dataset_files import (
     config_differences,
     prepare_output,
     read_dataset_yaml,
@@ -19,8 +20,7 @@ from datagen.dataset_files import (
     resolved_config,
     write_dataset_files,
 )
-from datagen.inputs import input_digests
-from datagen.runlock import RUN_FILE, GenerationError
+from datagen.run.inputs import input_digests
 
 HALF = np.array([30.0, 20.0, 10.0])
 # corner k has signs (-1)^(1 - bit) of k's bits 2, 1, 0 for x, y, z (vertex order kept in every file)
@@ -183,7 +183,7 @@ def test_resume_needs_the_same_config_and_inputs(cfg, caplog):
     meta = read_dataset_yaml(out)
     del meta["inputs"]
     (out / "dataset.yaml").write_text(yaml.safe_dump(meta))
-    with caplog.at_level(logging.WARNING, logger="datagen.dataset_files"):
+    with caplog.at_level(logging.WARNING, logger="datagen.run.dataset_files"):
         prepare_output(cfg, out, resume=True, overwrite=False, inputs={key: "sha256:0"})
     assert any("no input digests" in r.getMessage() for r in caplog.records)
 
@@ -216,7 +216,7 @@ def test_overwrite_clears_only_a_datagen_dataset_of_what_datagen_wrote(cfg, tmp_
     (scene / "scene_gt.json").write_text("{}")
     (scene / "rgb" / "my_edit.jpg").write_bytes(b"the user's")
     (out / "README.txt").write_text("the user's")
-    with caplog.at_level(logging.WARNING, logger="datagen.dataset_files"):
+    with caplog.at_level(logging.WARNING, logger="datagen.run.dataset_files"):
         prepare_output(cfg, out, resume=False, overwrite=True)
     left = sorted(p.relative_to(out).as_posix() for p in out.rglob("*"))
     assert left == ["README.txt", "train_render", "train_render/000000", "train_render/000000/rgb",

@@ -12,9 +12,9 @@ import torch
 import yaml
 from bop_fixture import write_tiny_bop
 
-from innovcnn import loader as L
-from innovcnn.checkpoints import load_checkpoint
 from innovcnn.errors import TrainError
+from innovcnn.nets.checkpoints import load_checkpoint
+from innovcnn.train import loader as L
 
 TORCHRUN = shutil.which("torchrun", path=str(Path(sys.executable).parent))
 
@@ -116,11 +116,11 @@ def test_a_crashing_rank_leaves_no_done_marker(ddp_data, tmp_path):
     crash = tmp_path / "sitecustomize.py"
     crash.write_text("import os\n"
                      "if os.environ.get('RANK') == '1':\n"
-                     "    import innovcnn.losses as L\n"
+                     "    import innovcnn.nets.losses as L\n"
                      "    def boom(*a, **k):\n"
                      "        raise RuntimeError('rank 1 fails')\n"
                      "    L.pvnet_loss = boom\n"
-                     "    import innovcnn.steps as S\n"
+                     "    import innovcnn.train.steps as S\n"
                      "    S.pvnet_loss = boom\n")
     import os
     r = _run(tmp_path, ddp_data, {"epochs": 2, "val_every": 0},

@@ -21,8 +21,8 @@ from raster_reference import project, rasterize
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import pdist
 
-from datagen.generate import generate
-from datagen.render import DEFAULT_ZFAR_MM, DEFAULT_ZNEAR_MM
+from datagen.render.renderer import DEFAULT_ZFAR_MM, DEFAULT_ZNEAR_MM
+from datagen.run.generate import generate
 
 pytestmark = pytest.mark.gl
 

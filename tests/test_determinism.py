@@ -4,7 +4,7 @@ load or the worker a shard went to (issue 13, item 1).
 The cause found: pyrender hands its renderer the lights as a set, iterated in the order of the nodes' hashes
 (memory addresses), and the shader adds the lights up in that order. Float addition is not associative, so a
 frame with two or more lights of one kind came out a pixel level apart in a few pixels depending on the
-allocation history of the process. datagen.render's scene lists its lights (and meshes) in the order they
+allocation history of the process. datagen.render.renderer's scene lists its lights (and meshes) in the order they
 were added.
 """
 import hashlib
@@ -17,11 +17,11 @@ import pytest
 import yaml
 from gen_fixture import small_pipeline
 
-from datagen import render
-from datagen.config import LINEMOD_K, load_pipeline
-from datagen.generate import generate
-from datagen.lighting import Light, Lighting
-from datagen.pyrender_ext import gl_classes
+from datagen.config.pipeline import LINEMOD_K, load_pipeline
+from datagen.render import renderer as render
+from datagen.render.lighting import Light, Lighting
+from datagen.render.pyrender_ext import gl_classes
+from datagen.run.generate import generate
 
 pytestmark = pytest.mark.gl
 
@@ -59,8 +59,8 @@ _FRAMES = r"""
 import hashlib
 import numpy as np
 import trimesh
-from datagen import render
-from datagen.lighting import Light, Lighting
+from datagen.render import renderer as render
+from datagen.render.lighting import Light, Lighting
 
 def frames_renderer():
     rend = render.Renderer(640, 480)

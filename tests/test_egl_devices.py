@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from datagen.egl_devices import pick_egl_device, renderer_warning
+from datagen.render.egl_devices import pick_egl_device, renderer_warning
 
 
 def test_workers_spread_over_the_gpus_by_cuda_ordinal():
@@ -33,7 +33,7 @@ def _python(code: str, **env) -> subprocess.CompletedProcess:
 
 def test_this_machines_egl_devices_have_no_cuda_ordinal_and_render_on_the_first():
     r = _python("from pyrender.platforms import egl\n"
-                "from datagen.egl_devices import choose_device, cuda_ordinals\n"
+                "from datagen.render.egl_devices import choose_device, cuda_ordinals\n"
                 "devs = egl.query_devices()\n"
                 "print(len(devs), cuda_ordinals(egl, devs), choose_device(egl)[1])\n")
     assert r.returncode == 0, r.stderr
@@ -42,10 +42,10 @@ def test_this_machines_egl_devices_have_no_cuda_ordinal_and_render_on_the_first(
 
 
 def test_the_context_warns_when_a_gpu_is_present_but_the_renderer_is_llvmpipe():
-    code = ("import logging, datagen.egl_devices as E\n"
+    code = ("import logging, datagen.render.egl_devices as E\n"
             "logging.basicConfig(level=logging.WARNING)\n"
             "E.nvidia_gpu_present = lambda: {present}\n"
-            "from datagen import render\n"
+            "from datagen.render import renderer as render\n"
             "render.get_renderer(32, 24)\n")
     warned = _python(code.format(present=True))
     assert warned.returncode == 0, warned.stderr

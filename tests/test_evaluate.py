@@ -7,10 +7,10 @@ import torch
 from bop_fixture import write_tiny_bop
 
 from innovcnn.config import EvaluateConfig, InnovTrainConfig, PVNetTrainConfig
-from innovcnn.evaluate import evaluate_models, evaluate_object, scored_samples
-from innovcnn.inference import load_models
-from innovcnn.report import write_report
-from innovcnn.train import train
+from innovcnn.eval.evaluate import evaluate_models, evaluate_object, scored_samples
+from innovcnn.eval.report import write_report
+from innovcnn.infer.inference import load_models
+from innovcnn.train.loop import train
 
 
 @pytest.fixture(scope="module")

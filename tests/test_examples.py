@@ -1,4 +1,4 @@
-"""datagen.examples: the shipped examples (``pipelines/``, ``assets/``) are found in the checkout or an installed
+"""datagen.tools.examples: the shipped examples (``pipelines/``, ``assets/``) are found in the checkout or an installed
 wheel's ``share/innovcnn``, load as valid pipelines whose files exist, and copy into a working folder where
 ``pipelines/demo.yaml`` runs as in the checkout (its paths are relative to the file)."""
 import filecmp
@@ -7,11 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from datagen import examples
-from datagen.config import load_pipeline, resolve_path
+from datagen.config.pipeline import load_pipeline, resolve_path
 from datagen.errors import DatagenError
-from datagen.examples import copy_examples, examples_root
-from datagen.mesh import mesh_input_files
+from datagen.models.mesh import mesh_input_files
+from datagen.tools import examples
+from datagen.tools.examples import copy_examples, examples_root
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "pipelines").glob("*.yaml"))
@@ -86,7 +86,7 @@ def _complete(root: Path) -> Path:
 
 def test_an_installed_package_finds_the_examples_under_share(tmp_path, monkeypatch):
     """A wheel installs the package into site-packages and the examples into <prefix>/share/innovcnn."""
-    site = tmp_path / "site-packages" / "datagen"
+    site = tmp_path / "site-packages" / "datagen" / "tools"
     site.mkdir(parents=True)
     monkeypatch.setattr(examples, "__file__", str(site / "examples.py"))
     prefix = tmp_path / "venv"

@@ -11,10 +11,10 @@ import pytest
 import trimesh
 from gen_fixture import small_config
 
-from datagen import bop
-from datagen.config import LINEMOD_K
-from datagen.export import ExportError, export_pvnet
-from datagen.generate import generate
+from datagen.bop import format as bop
+from datagen.config.pipeline import LINEMOD_K
+from datagen.run.generate import generate
+from datagen.tools.export import ExportError, export_pvnet
 
 pytestmark = pytest.mark.gl
 

@@ -1,4 +1,4 @@
-"""datagen.files: atomic writes, the whole file or nothing (docs/design.md, "Dataset layout": a temporary name,
+"""datagen.bop.files: atomic writes, the whole file or nothing (docs/design.md, "Dataset layout": a temporary name,
 then a rename; no run writes through a link)."""
 import errno
 import os
@@ -7,8 +7,8 @@ import threading
 
 import pytest
 
-from datagen import files
-from datagen.files import atomic_write_bytes, atomic_write_text
+from datagen.bop import files
+from datagen.bop.files import atomic_write_bytes, atomic_write_text
 
 
 def _leftovers(folder):

@@ -1,4 +1,4 @@
-"""datagen.fusion_source: the cut-out source of fusion. Which instances of a BOP split are usable (visible
+"""datagen.fusion.source: the cut-out source of fusion. Which instances of a BOP split are usable (visible
 enough, not truncated in their image; other objects are distractors), their decoded crops (the mask's box plus
 a 2 px margin) and the byte-bounded LRU cache of them, on tiny splits written by ``bop_fixture``."""
 import dataclasses
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from bop_fixture import box_corners, write_tiny_bop
 
-from datagen import bop
-from datagen.config import PipelineConfig, from_dict
-from datagen.fusion_source import ComposeError, Cutout, SourceInstance, SourcePool, get_pool, source_split_dir
+from datagen.bop import format as bop
+from datagen.config.pipeline import PipelineConfig, from_dict
+from datagen.fusion.source import ComposeError, Cutout, SourceInstance, SourcePool, get_pool, source_split_dir
 
 K = np.array([[143.1, 0.0, 81.3], [0.0, 143.4, 60.5], [0.0, 0.0, 1.0]])
 SIZE = (120, 160)

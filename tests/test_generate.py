@@ -10,10 +10,10 @@ import pytest
 import yaml
 from gen_fixture import OBJECTS, small_config, small_pipeline
 
-from datagen import bop
-from datagen.generate import generate
-from datagen.runlock import GenerationError
-from datagen.shards import plan_shards
+from datagen.bop import format as bop
+from datagen.bop.runlock import GenerationError
+from datagen.run.generate import generate
+from datagen.run.shards import plan_shards
 
 pytestmark = pytest.mark.gl
 

@@ -1,4 +1,4 @@
-"""datagen.gl: which GL platform a process uses (argument, else ``DATAGEN_GL_PLATFORM``, else egl), which are
+"""datagen.render.gl: which GL platform a process uses (argument, else ``DATAGEN_GL_PLATFORM``, else egl), which are
 installed, and the one-platform-per-process rule, checked without starting a context (no display, no GL
 library call: the process state and the library lookup are replaced for each test)."""
 import sys
@@ -6,9 +6,16 @@ import types
 
 import pytest
 
-from datagen import gl
 from datagen.errors import DatagenError
-from datagen.gl import DEFAULT_PLATFORM, ENV_PLATFORM, RENDERERS, RendererError, available_backends, resolve_platform
+from datagen.render import gl
+from datagen.render.gl import (
+    DEFAULT_PLATFORM,
+    ENV_PLATFORM,
+    RENDERERS,
+    RendererError,
+    available_backends,
+    resolve_platform,
+)
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""datagen.gpu_mesh: a trimesh mesh as the arrays the renderer uploads (float32 positions, normals welded across
+"""datagen.render.gpu_mesh: a trimesh mesh as the arrays the renderer uploads (float32 positions, normals welded across
 UV seams, uint32 indices) and its colour (a texture, linear vertex colours or a linear base colour; sRGB
 decoded). ``object_data`` takes the pyrender module as an argument; a stand-in whose ``Texture`` returns its
 arguments shows what would be uploaded, so no GL library is loaded."""
@@ -9,8 +9,8 @@ import pytest
 import trimesh
 from PIL import Image
 
-from datagen.gl import RendererError
-from datagen.gpu_mesh import ObjectData, object_data
+from datagen.render.gl import RendererError
+from datagen.render.gpu_mesh import ObjectData, object_data
 
 PYRENDER = types.SimpleNamespace(Texture=lambda **kw: kw)
 S2 = np.sqrt(0.5)

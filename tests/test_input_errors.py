@@ -10,9 +10,9 @@ import pytest
 from gen_fixture import OBJECTS, SMALL_CAM, one_line_error, small_pipeline
 
 from datagen import cli
-from datagen.config import ConfigError, load_pipeline
-from datagen.generate import generate
-from datagen.mesh import MeshError, load_mesh
+from datagen.config.pipeline import ConfigError, load_pipeline
+from datagen.models.mesh import MeshError, load_mesh
+from datagen.run.generate import generate
 
 CAM = SMALL_CAM
 TINY = dict(rendered=2, test=0, camera=CAM, poses={"distance_mm": [250.0, 400.0]},
@@ -141,7 +141,7 @@ def test_read_only_output_is_one_line_and_leaves_nothing(tmp_path, monkeypatch, 
 
     real_open = os.open
 
-    def os_open(path, flags, *a, **kw):       # atomic writes (datagen.files) open their temporary file here
+    def os_open(path, flags, *a, **kw):       # atomic writes (datagen.bop.files) open their temporary file here
         if flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT) and os.fsdecode(path).startswith(str(out)):
             raise OSError(errno.EROFS, "Read-only file system", os.fsdecode(path))
         return real_open(path, flags, *a, **kw)
@@ -157,10 +157,10 @@ def test_every_datagen_error_derives_from_one_base_that_the_cli_catches(capsys):
     import importlib
 
     from datagen.errors import DatagenError
-    names = {"backgrounds": "BackgroundError", "bop": "BopError", "cluster": "ClusterError",
-             "fusion_source": "ComposeError", "config": "ConfigError", "export": "ExportError",
-             "runlock": "GenerationError", "inspection": "InspectError", "keypoints": "KeypointError", "mesh": "MeshError",
-             "poses": "PoseSamplingError", "gl": "RendererError"}
+    names = {"scene.backgrounds": "BackgroundError", "bop.format": "BopError", "run.cluster": "ClusterError",
+             "fusion.source": "ComposeError", "config.pipeline": "ConfigError", "tools.export": "ExportError",
+             "bop.runlock": "GenerationError", "tools.inspection": "InspectError", "keypoints": "KeypointError",
+             "models.mesh": "MeshError", "scene.poses": "PoseSamplingError", "render.gl": "RendererError"}
     for mod, name in names.items():
         cls = getattr(importlib.import_module(f"datagen.{mod}"), name)
         assert issubclass(cls, DatagenError), name

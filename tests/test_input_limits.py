@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 from gen_fixture import OBJECTS, SMALL_CAM, one_line_error, small_pipeline
 
-from datagen.config import ConfigError, load_pipeline
-from datagen.generate import generate
-from datagen.validation import MAX_SHARDS
+from datagen.config.pipeline import ConfigError, load_pipeline
+from datagen.config.validation import MAX_SHARDS
+from datagen.run.generate import generate
 
 TINY = dict(rendered=2, test=0, objects=OBJECTS[:1], camera=SMALL_CAM, poses={"distance_mm": [250.0, 400.0]},
             generate={"workers": 1, "scene_size": 2, "shard_size": 1})

@@ -1,4 +1,4 @@
-"""datagen.inputs: content digests of a dataset's input files (what ``--resume`` compares): a file's digest is
+"""datagen.run.inputs: content digests of a dataset's input files (what ``--resume`` compares): a file's digest is
 the sha256 of its bytes (not its name's timestamps), a photo folder's is its listing (relative path and size
 of every file, sorted), and :func:`input_differences` names what changed, went or came."""
 import hashlib
@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen.config import PipelineConfig, from_dict
-from datagen.inputs import input_differences, input_digests
+from datagen.config.pipeline import PipelineConfig, from_dict
+from datagen.run.inputs import input_differences, input_digests
 
 OBJ = """mtllib box.mtl
 usemtl skin

@@ -10,8 +10,8 @@ import pytest
 from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
 from datagen import cli
-from datagen.config import load_pipeline
-from datagen.generate import generate
+from datagen.config.pipeline import load_pipeline
+from datagen.run.generate import generate
 
 pytestmark = pytest.mark.gl
 

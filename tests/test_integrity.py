@@ -1,4 +1,4 @@
-"""datagen.integrity: is a finished scene whole? The cheap check (exists, not empty, ends as its format ends) and
+"""datagen.bop.integrity: is a finished scene whole? The cheap check (exists, not empty, ends as its format ends) and
 the decoding check (decodes to the camera's size, the right kind of image), on a tiny scene written by
 ``bop_fixture.write_tiny_bop`` (no rendering)."""
 from pathlib import Path
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from bop_fixture import write_tiny_bop
 
-from datagen.integrity import SceneCheck, check_scene, file_problem, image_files
-from datagen.splits import SPLITS
+from datagen.bop.integrity import SceneCheck, check_scene, file_problem, image_files
+from datagen.config.splits import SPLITS
 
 H, W = 48, 64
 

@@ -92,7 +92,7 @@ def test_matches_reference_on_grid_ties():
 
 @pytest.mark.parametrize("name", ["ape", "glue"])
 def test_matches_reference_on_linemod_vertices(shared_data, name):
-    from datagen.mesh import load_mesh
+    from datagen.models.mesh import load_mesh
     mesh = load_mesh(shared_data / "lm_models" / name / "textured.obj", units="m")
     got = farthest_point_sampling(mesh.vertices, 8)
     np.testing.assert_array_equal(got, fps_reference_fast(mesh.vertices, 8))

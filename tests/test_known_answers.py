@@ -32,15 +32,15 @@ import trimesh
 import yaml
 from bop_fixture import write_tiny_bop
 
-import innovcnn.evaluate as evaluate_mod
-import innovcnn.inference as inference_mod
-from datagen.config import to_dict
-from innovcnn.bop_results import read_bop19_csv
-from innovcnn.checkpoints import save_checkpoint
+import innovcnn.eval.evaluate as evaluate_mod
+import innovcnn.infer.inference as inference_mod
+from datagen.config.pipeline import to_dict
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.config import PVNetTrainConfig
+from innovcnn.eval.bop_results import read_bop19_csv
+from innovcnn.eval.report import write_report
+from innovcnn.nets.checkpoints import save_checkpoint
 from innovcnn.nets.pvnet import PVNet
-from innovcnn.report import write_report
 
 HW = (48, 64)                          # 480 x 640 scaled by 1/10
 MOVES = [0.0, 0.05, 0.25, 0.60, None]  # fractions of the diameter; None: no pose
@@ -227,7 +227,7 @@ def test_ablation_table_is_the_mean_add_s_of_each_variant(tmp_path, monkeypatch,
 def test_bop19_time_is_the_whole_images_time(tmp_path):
     """The BOP19 CSV's time (what `innovcnn evaluate --bop-results` writes through rows_from_evaluation): an
     image's seconds over every object evaluated on it, the same on each of its lines; no line without a pose."""
-    from innovcnn.bop_results import rows_from_evaluation, write_bop19_csv
+    from innovcnn.eval.bop_results import rows_from_evaluation, write_bop19_csv
     R, t = np.eye(3), np.array([1.0, 2.0, 500.0])
 
     def row(im, seconds, posed=True):

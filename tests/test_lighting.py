@@ -1,10 +1,10 @@
-"""datagen.lighting: black-body colours, the Light record's checks, and the seeded sampling of lights and
+"""datagen.render.lighting: black-body colours, the Light record's checks, and the seeded sampling of lights and
 materials from their configured ranges (camera frame, OpenCV axes: z forward)."""
 import numpy as np
 import pytest
 
-from datagen.config import LightingConfig, MaterialConfig
-from datagen.lighting import (
+from datagen.config.pipeline import LightingConfig, MaterialConfig
+from datagen.render.lighting import (
     DEFAULT_MATERIAL,
     Light,
     Lighting,

@@ -1,10 +1,10 @@
-"""Tests of innovcnn.losses against plain-loop references and on degenerate masks."""
+"""Tests of innovcnn.nets.losses against plain-loop references and on degenerate masks."""
 import math
 
 import pytest
 import torch
 
-from innovcnn.losses import innovation_loss, masked_smooth_l1, pvnet_loss
+from innovcnn.nets.losses import innovation_loss, masked_smooth_l1, pvnet_loss
 
 
 def _smooth_l1(d: float, beta: float) -> float:

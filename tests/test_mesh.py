@@ -9,8 +9,8 @@ import yaml
 from PIL import Image
 from scipy.spatial.distance import pdist
 
-from datagen.mesh import Mesh, MeshError, diameter, load_mesh, sample_texture
-from datagen.model_files import mesh_vertex_colors, models_info_entry, write_bop_ply
+from datagen.models.mesh import Mesh, MeshError, diameter, load_mesh, sample_texture
+from datagen.models.model_files import mesh_vertex_colors, models_info_entry, write_bop_ply
 
 LM = {"ape": (1, 5841, 102.0987), "glue": (11, 7479, 175.8893)}  # BOP id, vertex count, diameter (mm)
 
@@ -102,7 +102,7 @@ def test_linemod_loads_fast_and_without_texture(shared_data):
 
 def test_unit_guess_warns(shared_data, caplog, tmp_path):
     path = shared_data / "lm_models" / "ape" / "textured.obj"
-    with caplog.at_level(logging.WARNING, logger="datagen.mesh"):
+    with caplog.at_level(logging.WARNING, logger="datagen.models.mesh"):
         mesh = load_mesh(path)
     assert mesh.units_in_file == "m"
     assert abs(mesh.diameter - LM["ape"][2]) < 0.01
@@ -110,11 +110,11 @@ def test_unit_guess_warns(shared_data, caplog, tmp_path):
     assert any(str(path) in m and "'m'" in m for m in msgs)
     caplog.clear()
     small = write_tetra_obj(tmp_path, scale=50.0)
-    with caplog.at_level(logging.WARNING, logger="datagen.mesh"):
+    with caplog.at_level(logging.WARNING, logger="datagen.models.mesh"):
         assert load_mesh(small).units_in_file == "mm"
     assert any(str(small) in r.getMessage() and "'mm'" in r.getMessage() for r in caplog.records)
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="datagen.mesh"):
+    with caplog.at_level(logging.WARNING, logger="datagen.models.mesh"):
         load_mesh(small, units="mm")
     assert not caplog.records
 

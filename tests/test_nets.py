@@ -6,9 +6,9 @@ import torch
 import torch.nn.functional as F
 
 from datagen.targets import vector_field
-from innovcnn.data import IMAGENET_MEAN, IMAGENET_STD
-from innovcnn.losses import innovation_loss, pvnet_loss
+from innovcnn.data.dataset import IMAGENET_MEAN, IMAGENET_STD
 from innovcnn.nets.innovation import EstimateAutoencoder, InnovationCNN, InnovationEstimator, pixel_coordinates
+from innovcnn.nets.losses import innovation_loss, pvnet_loss
 from innovcnn.nets.pvnet import PVNet
 from innovcnn.nets.resnet import ResNet18, load_torchvision_weights
 

@@ -3,7 +3,7 @@
 near zero), so every camera, affine and keypoint transform between the networks and PnP is the right one.
 
 An oracle network sees, for each input image, the geometry it was made with: every network input of the
-evaluation and of prediction is an image warped by ``innovcnn.augment.warp_image`` (the dataset's first pass,
+evaluation and of prediction is an image warped by ``innovcnn.data.augment.warp_image`` (the dataset's first pass,
 the zoomed crop, the predictor's resize), so the test wraps that function to record, for each output image,
 the source -> input affine A and which test image it came from. From the ground-truth pose (R, t) and the
 source camera K of that image, the oracle computes the truth in the input image with nothing of the library:
@@ -27,16 +27,16 @@ import yaml
 from bop_fixture import LINEMOD_K, write_tiny_bop
 from raster_reference import project, rasterize
 
-import innovcnn.augment as augment_mod
-import innovcnn.evaluate as evaluate_mod
-import innovcnn.inference as inference_mod
+import innovcnn.data.augment as augment_mod
+import innovcnn.eval.evaluate as evaluate_mod
+import innovcnn.infer.inference as inference_mod
 import innovcnn.predict as predict_mod
-from datagen.config import to_dict
-from innovcnn.bop_results import read_bop19_csv
-from innovcnn.checkpoints import save_checkpoint
+from datagen.config.pipeline import to_dict
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.config import InnovTrainConfig, PVNetTrainConfig, ZoomConfig
-from innovcnn.data import normalize_image, read_image
+from innovcnn.data.dataset import normalize_image, read_image
+from innovcnn.eval.bop_results import read_bop19_csv
+from innovcnn.nets.checkpoints import save_checkpoint
 
 HW = (64, 80)             # network input; the source images are 480 x 640
 N_IMAGES = 4
@@ -284,7 +284,7 @@ def test_refinement_of_a_known_wrong_field_has_the_known_state_distances(setup, 
 def test_validation_with_an_oracle_pvnet_scores_every_pose(setup, monkeypatch):
     """Training's validation (the val figures of metrics.jsonl) through the evaluation's path, zoom included,
     with the oracle PVNet: every pose right, the field cosine 1 on the true mask, the mask IoU near 1."""
-    from innovcnn.steps import PVNetStep
+    from innovcnn.train.steps import PVNetStep
     data = setup[0]
     truth = Truth(data, split="val")
     nets = _install(monkeypatch, truth)

@@ -3,7 +3,7 @@ workers, the backend (loky, dask) or interruptions (SIGKILL, disk full); orphane
 cannot touch a folder that a later run owns; a dask scheduler that does not answer fails fast.
 
 Every generation here is the same small pipeline: objects 1 and 2, 20 rendered images each, 40 fused
-(when datagen.compose is present), 40 test images, at 320x240 (LINEMOD's K scaled by 1/2), scenes of 10
+(when datagen.fusion.compose is present), 40 test images, at 320x240 (LINEMOD's K scaled by 1/2), scenes of 10
 images in shards of 5, so 24 shards run in parallel.
 """
 import errno
@@ -22,17 +22,17 @@ import pytest
 import yaml
 from gen_fixture import small_pipeline
 
-from datagen import shards as shardmod
-from datagen import writer
-from datagen.cluster import DEFAULT_TIMEOUT_S, ENV_TIMEOUT, ClusterError, connect_timeout
-from datagen.config import LINEMOD_K, OUTPUT_NEUTRAL_KEYS, load_pipeline
-from datagen.generate import generate
-from datagen.runlock import RUN_FILE, GenerationError
-from datagen.shards import plan_shards, run_shard
+from datagen.bop import writer
+from datagen.bop.runlock import RUN_FILE, GenerationError
+from datagen.config.pipeline import LINEMOD_K, OUTPUT_NEUTRAL_KEYS, load_pipeline
+from datagen.run import shards as shardmod
+from datagen.run.cluster import DEFAULT_TIMEOUT_S, ENV_TIMEOUT, ClusterError, connect_timeout
+from datagen.run.generate import generate
+from datagen.run.shards import plan_shards, run_shard
 
 pytestmark = pytest.mark.gl
 
-HAVE_FUSE = importlib.util.find_spec("datagen.compose") is not None
+HAVE_FUSE = importlib.util.find_spec("datagen.fusion.compose") is not None
 SCALE = 0.5
 COUNTS = {"train_render": 40, "train_fuse": 40 if HAVE_FUSE else 0, "test": 40}
 

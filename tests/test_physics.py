@@ -1,4 +1,4 @@
-"""datagen.physics: dropped bodies come to rest on the plane or on each other without interpenetrating (checked
+"""datagen.scene.physics: dropped bodies come to rest on the plane or on each other without interpenetrating (checked
 from the poses and the meshes alone by tests/physics_reference.py, not from the simulator's report), inside
 the bin; the same generator gives the same poses; on_surface poses rest exactly on z = 0 without overlap;
 convex decompositions are cached by mesh content."""
@@ -8,8 +8,8 @@ import trimesh
 from gen_fixture import OBJECTS
 from physics_reference import penetration_depth, transform
 
-from datagen import physics
-from datagen.mesh import load_mesh
+from datagen.models.mesh import load_mesh
+from datagen.scene import physics
 
 REST_MM = 3.0          # a body at rest touches the plane or another body within this (the hulls' margin)
 PEN_MM = 2.0           # the deepest overlap allowed between two bodies or with the plane
@@ -110,6 +110,6 @@ def test_the_simulator_prints_nothing():
     import happens)."""
     import subprocess
     import sys
-    r = subprocess.run([sys.executable, "-c", "from datagen import physics; physics.World().close(); print('ok')"],
-                       capture_output=True, text=True)
+    code = "from datagen.scene import physics; physics.World().close(); print('ok')"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0 and r.stdout == "ok\n" and r.stderr == "", (r.stdout, r.stderr)

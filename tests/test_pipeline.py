@@ -8,9 +8,9 @@ import pytest
 import yaml
 from bop_fixture import write_tiny_bop
 
-from datagen.config import load_pipeline
-from innovcnn.budget import write_unit
-from innovcnn.checkpoints import load_checkpoint
+from datagen.config.pipeline import load_pipeline
+from innovcnn.nets.budget import write_unit
+from innovcnn.nets.checkpoints import load_checkpoint
 from innovcnn.pipeline import ablation_stage, evaluate_stage, runs_root, train_stage
 
 TINY = {"epochs": 20, "max_steps": 2, "batch_size": 4, "height": 64, "width": 80, "net_width": 0.25,

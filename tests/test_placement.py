@@ -1,4 +1,4 @@
-"""datagen.placement: where a cut-out goes. The camera rotation R that brings the model origin's ray onto the
+"""datagen.fusion.placement: where a cut-out goes. The camera rotation R that brings the model origin's ray onto the
 chosen pixel (turned in-plane about that ray), the exact homography H = K_out R K_src^-1 of the crop, the new
 pose (R @ R_m2c, R @ t_m2c), the warped mask, its truncation, and the far-to-near paste order with the visible
 fractions it leaves (docs/design.md, "Splits": fusion is exact, cut-outs are never scaled).
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datagen.fusion_source import Cutout, SourceInstance
-from datagen.placement import Placement, paste_order, place_cutout, visible_fractions, warp_rgb
+from datagen.fusion.placement import Placement, paste_order, place_cutout, visible_fractions, warp_rgb
+from datagen.fusion.source import Cutout, SourceInstance
 
 K_SRC = np.array([[300.0, 0.0, 80.3], [0.0, 305.0, 60.7], [0.0, 0.0, 1.0]])
 SRC_W, SRC_H = 160, 120

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from datagen.png import encode_png
+from datagen.bop.png import encode_png
 
 
 def decode(data: bytes) -> np.ndarray:

@@ -7,8 +7,8 @@ import pytest
 from scipy import stats
 from scipy.spatial.transform import Rotation
 
-from datagen.config import LINEMOD_K, PoseConfig
-from datagen.poses import (
+from datagen.config.pipeline import LINEMOD_K, PoseConfig
+from datagen.scene.poses import (
     PoseSamplingError,
     SceneGtPoseSampler,
     SpherePoseSampler,

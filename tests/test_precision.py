@@ -5,9 +5,9 @@ import logging
 import pytest
 import torch
 
-from innovcnn import precision as P
-from innovcnn.losses import innovation_loss, pvnet_loss
+from innovcnn.nets import precision as P
 from innovcnn.nets.innovation import InnovationCNN
+from innovcnn.nets.losses import innovation_loss, pvnet_loss
 from innovcnn.nets.pvnet import PVNet
 from innovcnn.nets.resnet import WeightsUnavailable, resolve_backbone_weights
 
@@ -63,7 +63,7 @@ def test_auto_and_fallback(monkeypatch, caplog):
     assert P.resolve_precision("auto", CPU).name == "bf16"
     monkeypatch.setattr(P, "cpu_has_bf16", lambda: False)
     assert P.resolve_precision("auto", CPU).name == "fp32"
-    with caplog.at_level(logging.WARNING, logger="innovcnn.precision"):
+    with caplog.at_level(logging.WARNING, logger="innovcnn.nets.precision"):
         p = P.resolve_precision("bf16", CPU)
     assert p.name == "fp32" and p.dtype is None
     assert len(caplog.records) == 1 and "no bf16" in caplog.records[0].getMessage()

@@ -12,13 +12,13 @@ import pytest
 import yaml
 from bop_fixture import LINEMOD_K, write_tiny_bop
 
-from innovcnn.bop_results import read_bop19_csv
 from innovcnn.cli import main as innovcnn_main
 from innovcnn.config import EvaluateConfig, InnovTrainConfig, PVNetTrainConfig
-from innovcnn.data import PoseDataset
-from innovcnn.evaluate import evaluate_object
+from innovcnn.data.dataset import PoseDataset
+from innovcnn.eval.bop_results import read_bop19_csv
+from innovcnn.eval.evaluate import evaluate_object
 from innovcnn.predict import Predictor, parse_K
-from innovcnn.train import train
+from innovcnn.train.loop import train
 
 
 @pytest.fixture(scope="module")

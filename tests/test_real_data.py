@@ -12,16 +12,16 @@ import torch
 import yaml
 from bop_fixture import write_downloaded_bop, write_tiny_bop
 
-from datagen.bop import load_json
-from datagen.config import ConfigError, load_pipeline
-from innovcnn.checkpoints import load_checkpoint
+from datagen.bop.format import load_json
+from datagen.config.pipeline import ConfigError, load_pipeline
 from innovcnn.cli import main as innovcnn_main
-from innovcnn.config import PVNetTrainConfig, load_sections
-from innovcnn.data import PoseDataset
-from innovcnn.loader import epoch_batches
-from innovcnn.selection import SelectionError, read_image_list, target_indices
-from innovcnn.sources import MixedDataset, parse_train_sources, training_sources
-from innovcnn.train import train
+from innovcnn.config import PVNetTrainConfig, load_sections, parse_train_sources
+from innovcnn.data.dataset import PoseDataset
+from innovcnn.data.selection import SelectionError, read_image_list, target_indices
+from innovcnn.data.sources import MixedDataset, training_sources
+from innovcnn.nets.checkpoints import load_checkpoint
+from innovcnn.train.loader import epoch_batches
+from innovcnn.train.loop import train
 
 SEED = 5
 

@@ -7,16 +7,16 @@ import torch
 
 from datagen.targets import vector_field
 from innovcnn.config import InnovTrainConfig
+from innovcnn.infer.refine import innovation_norm, refine
 from innovcnn.metrics import add, state_distance
 from innovcnn.nets.innovation import InnovationCNN
 from innovcnn.pnp import solve_pnp
-from innovcnn.refine import innovation_norm, refine
 
 
 def oracle_innovation(X_gt):
     """The true gradient of Phi = 1/2 |X - X_gt|^2: F(X) = X - X_gt."""
     return lambda X: X - X_gt
-from innovcnn.steps import innov_step
+from innovcnn.train.steps import innov_step
 from innovcnn.voting import ransac_voting
 
 K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]]) / 4

@@ -1,4 +1,4 @@
-"""datagen.render against an independent reference rasteriser (tests/raster_reference.py).
+"""datagen.render.renderer against an independent reference rasteriser (tests/raster_reference.py).
 
 Runs on Mesa's software EGL; skipped only where no libEGL is installed. OSMesa runs in a subprocess (one GL
 platform per process).
@@ -17,10 +17,10 @@ import trimesh
 from raster_reference import rasterize
 from scipy.spatial.transform import Rotation
 
-from datagen import render
-from datagen.config import LightingConfig, MaterialConfig
-from datagen.gl import ENV_PLATFORM, RENDERERS, RendererError, available_backends, resolve_platform
-from datagen.lighting import Light, Lighting, kelvin_to_rgb, sample_lighting, sample_material
+from datagen.config.pipeline import LightingConfig, MaterialConfig
+from datagen.render import renderer as render
+from datagen.render.gl import ENV_PLATFORM, RENDERERS, RendererError, available_backends, resolve_platform
+from datagen.render.lighting import Light, Lighting, kelvin_to_rgb, sample_lighting, sample_material
 
 pytestmark = pytest.mark.gl
 
@@ -295,8 +295,8 @@ def test_bad_input_gives_one_line_errors(renderer, monkeypatch):
 _OSMESA_SCRIPT = r"""
 import json, sys
 import numpy as np, trimesh
-from datagen import render
-from datagen.gl import RENDERERS
+from datagen.render import renderer as render
+from datagen.render.gl import RENDERERS
 spec = json.load(open(sys.argv[1]))
 mesh = trimesh.load(spec["mesh"], process=False)
 r = render.Renderer(spec["w"], spec["h"], recreate_every=2)
@@ -400,7 +400,7 @@ def test_sample_material_follows_config():
 def test_platform_that_cannot_start_gives_one_line_error(tmp_path):
     env = dict(os.environ, DATAGEN_GL_PLATFORM="egl", EGL_DEVICE_ID="99", PYTHONPATH=str(ROOT))
     env.pop("PYOPENGL_PLATFORM", None)
-    script = ("from datagen import render\nfrom datagen.gl import RendererError\n"
+    script = ("from datagen.render import renderer as render\nfrom datagen.render.gl import RendererError\n"
               "try:\n    render.Renderer(64, 48)\n"
               "except RendererError as e:\n    print(repr(str(e)))\n")
     proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=60)
@@ -414,7 +414,7 @@ def test_the_pyrender_extension_refuses_another_pyrender_version():
     """The subclasses override pyrender 0.1.45's private API: another version is one line, not a wrong frame."""
     import types
 
-    from datagen.pyrender_ext import PATCHED_PYRENDER, _check_version
+    from datagen.render.pyrender_ext import PATCHED_PYRENDER, _check_version
     _check_version(types.SimpleNamespace(__version__=PATCHED_PYRENDER[0]))
     with pytest.raises(RendererError, match=r"pyrender 0\.2\.0 is installed.*pip install pyrender==0\.1\.45"):
         _check_version(types.SimpleNamespace(__version__="0.2.0"))

@@ -7,7 +7,7 @@ import pytest
 from disk_full import disk_full
 
 from innovcnn.errors import InnovcnnError
-from innovcnn.report import write_overlays, write_report
+from innovcnn.eval.report import write_overlays, write_report
 
 
 def _result(shift: float = 0.0) -> dict:
@@ -44,7 +44,7 @@ def _overlay_input(tmp_path):
     """(object model of a tiny dataset, one overlay record of a pose at 700 mm) for write_overlays."""
     from bop_fixture import LINEMOD_K, write_tiny_bop
 
-    from innovcnn.evaluate import load_object_model
+    from innovcnn.eval.evaluate import load_object_model
     obj = load_object_model(write_tiny_bop(tmp_path / "d", n_images=1, split="test", seed=2), 1)
     pose = {"R": np.eye(3), "t": np.array([0.0, 0.0, 700.0])}
     return obj, {"image": np.zeros((48, 64, 3), np.uint8), "K": LINEMOD_K / [[10], [10], [1]],

@@ -15,8 +15,8 @@ import numpy as np
 import yaml
 from gen_fixture import OBJECTS, SMALL_CAM, small_pipeline
 
-from innovcnn.budget import write_unit
-from innovcnn.checkpoints import load_checkpoint
+from innovcnn.nets.budget import write_unit
+from innovcnn.nets.checkpoints import load_checkpoint
 
 TINY = {"max_steps": 6, "batch_size": 4, "height": 32, "width": 48, "net_width": 0.25, "num_workers": 0,
         "val_every": 0, "log_every": 1}

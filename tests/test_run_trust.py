@@ -15,9 +15,9 @@ import torch
 import yaml
 from bop_fixture import write_tiny_bop
 
-import innovcnn.steps as steps_mod
-from innovcnn.checkpoints import file_digest, load_checkpoint
+import innovcnn.train.steps as steps_mod
 from innovcnn.cli import main as innovcnn_main
+from innovcnn.nets.checkpoints import file_digest, load_checkpoint
 
 SMALL = {"max_steps": 4, "batch_size": 4, "height": 32, "width": 48, "net_width": 0.25, "num_workers": 0,
          "val_every": 0, "splits": ["train_render"], "log_every": 1}
@@ -138,7 +138,7 @@ def test_interrupted_innovation_run_does_not_resume_on_another_pvnet(setup, caps
 def test_a_run_folder_in_use_is_refused_and_a_killed_holder_leaves_no_lock(setup, capsys):
     data, runs, pipeline = setup
     rdir = runs / PV
-    code = ("import sys, time; from innovcnn.checkpoints import run_lock\n"
+    code = ("import sys, time; from innovcnn.nets.checkpoints import run_lock\n"
             f"with run_lock({str(rdir)!r}):\n    print('held', flush=True); time.sleep(60)\n")
     holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
@@ -281,7 +281,7 @@ def test_pickle_payload_checkpoint_is_refused_in_plain_words(setup, capsys, tmp_
 
 def test_full_disk_while_checkpointing_keeps_the_old_one_and_no_tmp(setup, capsys, monkeypatch):
     data, runs, pipeline = setup
-    import datagen.files as files
+    import datagen.bop.files as files
     real_fdopen, seen = os.fdopen, []
 
     class Full:

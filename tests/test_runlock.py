@@ -1,4 +1,4 @@
-"""datagen.runlock: a run owns its dataset folder through ``.datagen_run.json`` (run id, pid, host); a folder
+"""datagen.bop.runlock: a run owns its dataset folder through ``.datagen_run.json`` (run id, pid, host); a folder
 whose owner is alive on this host is refused, a dead owner's folder is taken over, and a shard or worker of a
 run that no longer owns the folder stops (docs/design.md, "Dataset layout": a run owns its output folder
 through its run file)."""
@@ -14,7 +14,15 @@ from pathlib import Path
 
 import pytest
 
-from datagen.runlock import RUN_FILE, GenerationError, check_owner, claim_run, io_error, refuse_if_in_use, release_run
+from datagen.bop.runlock import (
+    RUN_FILE,
+    GenerationError,
+    check_owner,
+    claim_run,
+    io_error,
+    refuse_if_in_use,
+    release_run,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -88,7 +96,7 @@ def test_an_owner_on_another_host_is_taken_over_with_a_warning(tmp_path, caplog)
     # a live pid here, but the run file says another host: its pid says nothing about this host's processes
     _write_run(tmp_path, run_id="b" * 32, pid=os.getppid(), host="some-other-host", started=0.0)
     refuse_if_in_use(tmp_path)
-    with caplog.at_level(logging.WARNING, logger="datagen.runlock"):
+    with caplog.at_level(logging.WARNING, logger="datagen.bop.runlock"):
         run_id = claim_run(tmp_path)
     assert any("some-other-host" in r.getMessage() and "taking over" in r.getMessage() for r in caplog.records)
     assert _read_run(tmp_path)["run_id"] == run_id
@@ -121,7 +129,7 @@ def test_check_owner(tmp_path):
 _ORPHAN = """
 import json, sys
 from pathlib import Path
-from datagen.runlock import RUN_FILE, check_owner
+from datagen.bop.runlock import RUN_FILE, check_owner
 folder, pid, host, run_id = Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
 (folder / RUN_FILE).write_text(json.dumps({"run_id": run_id, "pid": pid, "host": host, "started": 0}))
 check_owner(folder, run_id)

@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 
 from datagen.geometry import mask_bbox
-from datagen.scenes import blend_over
+from datagen.render.scenes import blend_over
 
 
 def reference_blend(fg, mask, bg, sigma):

@@ -27,14 +27,14 @@ import pytest
 import torch
 from bop_fixture import LINEMOD_K, write_tiny_bop
 
-import innovcnn.evaluate as evaluate_mod
-import innovcnn.inference as inference_mod
-from datagen.config import to_dict
-from innovcnn.checkpoints import save_checkpoint
+import innovcnn.eval.evaluate as evaluate_mod
+import innovcnn.infer.inference as inference_mod
+from datagen.config.pipeline import to_dict
 from innovcnn.config import EvaluateConfig, PVNetTrainConfig
-from innovcnn.data import PoseDataset
+from innovcnn.data.dataset import PoseDataset
+from innovcnn.eval.report import markdown_tables, summarize, write_report
+from innovcnn.nets.checkpoints import save_checkpoint
 from innovcnn.nets.pvnet import PVNet
-from innovcnn.report import markdown_tables, summarize, write_report
 
 HW = (64, 80)               # network resolution; the source images are 480 x 640 (K 8 times larger)
 N_CASES = 6

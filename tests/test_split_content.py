@@ -1,13 +1,13 @@
 """What the generated splits hold, observed in the files: the test split's visible masks are occluded where
 objects overlap, and with a folder of photos the test split's backgrounds are photos that training never
-sees (every 10th file, sorted, is held out: datagen.context.background_sources)."""
+sees (every 10th file, sorted, is held out: datagen.render.context.background_sources)."""
 import cv2
 import numpy as np
 import pytest
 from gen_fixture import OBJECTS, small_config
 
-from datagen import bop
-from datagen.generate import generate
+from datagen.bop import format as bop
+from datagen.run.generate import generate
 
 pytestmark = pytest.mark.gl
 

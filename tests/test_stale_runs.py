@@ -5,9 +5,9 @@ import pytest
 import yaml
 from bop_fixture import write_tiny_bop
 
-from datagen.config import ConfigError, load_pipeline
-from innovcnn.checkpoints import load_checkpoint
+from datagen.config.pipeline import ConfigError, load_pipeline
 from innovcnn.cli import main as innovcnn_main
+from innovcnn.nets.checkpoints import load_checkpoint
 from innovcnn.pipeline import ablation_stage
 
 
@@ -89,9 +89,9 @@ def test_section_value_errors_name_the_file_and_key(tmp_path, capsys):
 
 
 def test_one_error_base_class():
-    from innovcnn.bop_results import BopResultsError
-    from innovcnn.data import DatasetError
+    from innovcnn.data.dataset import DatasetError
     from innovcnn.errors import EvaluationError, InnovcnnError, TrainError
+    from innovcnn.eval.bop_results import BopResultsError
     from innovcnn.metrics import UnitsError
     from innovcnn.nets.resnet import WeightsUnavailable
     from innovcnn.pnp import PnPError
@@ -102,7 +102,7 @@ def test_one_error_base_class():
 def test_the_data_digest_ignores_the_training_sections(tmp_path):
     """dataset.yaml records the whole pipeline; a generation run again with other training settings rewrites
     it. Its digest (what a finished run is matched on) must follow the images, not the pvnet/innov sections."""
-    from innovcnn.checkpoints import data_digest
+    from innovcnn.nets.checkpoints import data_digest
 
     def digest(**config):
         (tmp_path / "dataset.yaml").write_text(yaml.safe_dump({"seed": 1, "inputs": {"a": "x"}, "config": config}))

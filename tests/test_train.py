@@ -5,10 +5,10 @@ import pytest
 import torch
 from bop_fixture import write_tiny_bop
 
-from innovcnn.checkpoints import load_checkpoint
 from innovcnn.config import InnovTrainConfig, PVNetTrainConfig, learning_rate
 from innovcnn.errors import TrainError
-from innovcnn.train import train
+from innovcnn.nets.checkpoints import load_checkpoint
+from innovcnn.train.loop import train
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +84,7 @@ def test_tiny_pvnet_loss_halves(tiny_data, tmp_path):
 def test_resume_continues_from_same_step(tiny_data, tmp_path, monkeypatch):
     """A run killed in its second epoch resumes from the checkpoint of the first (step 8) to the same weights
     as an uninterrupted run; the cosine schedule makes any misplaced step visible."""
-    import innovcnn.steps as T
+    import innovcnn.train.steps as T
     a, b = tmp_path / "a", tmp_path / "b"
     cfg = _cfg(max_steps=12, lr_schedule="cosine", lr_min=1e-5)
     train("pvnet", tiny_data, a, 1, cfg, progress=False)                    # uninterrupted: 12 steps

@@ -11,13 +11,13 @@ import pytest
 import torch
 from bop_fixture import write_tiny_bop
 
-import innovcnn.steps as steps_mod
+import innovcnn.train.steps as steps_mod
 from innovcnn.config import InnovTrainConfig, PVNetTrainConfig
 from innovcnn.fields import vector_field_torch
-from innovcnn.losses import masked_smooth_l1
 from innovcnn.nets.innovation import InnovationCNN
-from innovcnn.steps import innov_step
-from innovcnn.train import train
+from innovcnn.nets.losses import masked_smooth_l1
+from innovcnn.train.loop import train
+from innovcnn.train.steps import innov_step
 
 
 @pytest.fixture(autouse=True)

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 from gen_fixture import OBJECTS, SMALL_CAM, file_tree, one_line_error, small_pipeline
 
-from datagen.config import load_pipeline
-from datagen.generate import generate
+from datagen.config.pipeline import load_pipeline
+from datagen.run.generate import generate
 
 pytestmark = pytest.mark.gl
 

@@ -9,15 +9,15 @@ import pytest
 import yaml
 from gen_fixture import small_config, small_pipeline
 
-from datagen import bop
-from datagen.backgrounds import FolderBackgrounds, ProceduralBackgrounds
+from datagen.bop import format as bop
+from datagen.bop.runlock import GenerationError
 from datagen.cli import build_parser, load_config_with_flags
-from datagen.context import build_context
-from datagen.generate import generate
-from datagen.inspection import inspect_dataset
-from datagen.runlock import GenerationError
-from datagen.shards import image_rng, plan_shards
-from datagen.splits import SPLITS
+from datagen.config.splits import SPLITS
+from datagen.render.context import build_context
+from datagen.run.generate import generate
+from datagen.run.shards import image_rng, plan_shards
+from datagen.scene.backgrounds import FolderBackgrounds, ProceduralBackgrounds
+from datagen.tools.inspection import inspect_dataset
 
 K_SMALL = [[143.1, 0.0, 80.0], [0.0, 143.4, 60.0], [0.0, 0.0, 1.0]]
 # 160x120 for speed; one light per image, so that an image's bytes do not depend on what this process rendered
@@ -104,7 +104,7 @@ def test_val_split_is_written_like_test_with_other_images(val_dataset):
 
 @pytest.mark.gl
 def test_val_split_loads_in_pose_dataset_and_inspect(val_dataset, tmp_path):
-    from innovcnn.data import PoseDataset
+    from innovcnn.data.dataset import PoseDataset
     root, _, _ = val_dataset
     ds = PoseDataset(root, splits=("val",), obj_id=1, out_hw=(48, 64), augment=None)
     assert len(ds) == 3 and {ds.info(i)["split"] for i in range(3)} == {"val"}

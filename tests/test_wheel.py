@@ -1,10 +1,12 @@
-"""Packaging as users meet it: the wheel built from the repository, installed into a fresh venv outside the
-checkout, carries the demo objects and pipelines (`datagen examples`) and generates images from them."""
+"""Packaging as users meet it: the wheel built from the repository holds every module of the packages and their
+subpackages and, installed into a fresh venv outside the checkout, carries the demo objects and pipelines
+(`datagen examples`) and generates images from them."""
 import json
 import os
 import subprocess
 import sys
 import sysconfig
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -19,6 +21,10 @@ def test_the_wheel_installs_and_generates_demo_images_outside_the_checkout(tmp_p
     subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation", "-q",
                     "-w", str(dist)], check=True, capture_output=True, text=True, timeout=300)
     (wheel,) = dist.glob("innovcnn-*.whl")
+    # every module of the two packages and their subpackages (datagen.bop, innovcnn.nets, ...) is in the wheel
+    modules = {p.relative_to(ROOT).as_posix() for pkg in ("datagen", "innovcnn") for p in (ROOT / pkg).rglob("*.py")}
+    missing = modules - set(zipfile.ZipFile(wheel).namelist())
+    assert not missing, sorted(missing)
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
     py = venv / "bin" / "python"

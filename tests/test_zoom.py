@@ -8,11 +8,11 @@ import torch
 from bop_fixture import write_tiny_bop
 
 from datagen.targets import vector_field
-from innovcnn.augment import AugmentConfig, mask_box, transform_points, warp_image, warp_mask, zoom_affine
-from innovcnn.config import EvaluateConfig, ZoomConfig
-from innovcnn.data import PoseDataset, read_image, read_mask
-from innovcnn.evaluate import load_object_model, score_pose
-from innovcnn.inference import pose_from_field, zoom_affines
+from innovcnn.config import AugmentConfig, EvaluateConfig, ZoomConfig
+from innovcnn.data.augment import mask_box, transform_points, warp_image, warp_mask, zoom_affine
+from innovcnn.data.dataset import PoseDataset, read_image, read_mask
+from innovcnn.eval.evaluate import load_object_model, score_pose
+from innovcnn.infer.inference import pose_from_field, zoom_affines
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,8 @@ at H/8 concatenate [encoder output 256, layer2 128] -> 3x3 conv -> 128, upsample
 bias-free + BN + LeakyReLU(0.1); upsampling is bilinear with ``align_corners=False``; the output has no activation
 (the field is not normalised). Post-processing (voting, PnP) lives elsewhere.
 
-Input: (B, 3, H, W) RGB normalised by the caller with ImageNet mean / std (:func:`innovcnn.data.normalize_image`);
-H and W multiples of 8 (ValueError otherwise).
+Input: (B, 3, H, W) RGB normalised by the caller with ImageNet mean / std
+(:func:`innovcnn.data.dataset.normalize_image`); H and W multiples of 8 (ValueError otherwise).
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ class PVNet(nn.Module):
 
     Args:
         num_keypoints: K (9 = 8 FPS points + centre); the field has 2K channels.
-        in_channels: image channels (3, RGB normalised by :func:`innovcnn.data.normalize_image`).
+        in_channels: image channels (3, RGB normalised by :func:`innovcnn.data.dataset.normalize_image`).
         seg_classes: segmentation classes (2: background, object).
         width: channel multiplier of the whole net (1.0 is PVNet; small values only for fast CPU tests;
             parameter names do not change, torchvision weights need 1.0).

@@ -12,7 +12,7 @@ first block has stride 1 (the 1x1 shortcut conv too) and every 3x3 conv in layer
 dilation in its first conv, and torchvision's own BasicBlock refuses dilation altogether.)
 
 Input normalisation is the caller's: ImageNet mean / std, as the torchvision weights expect
-(:func:`innovcnn.data.normalize_image`).
+(:func:`innovcnn.data.dataset.normalize_image`).
 """
 
 from __future__ import annotations
