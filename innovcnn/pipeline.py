@@ -305,10 +305,11 @@ def _ddp_wait_group(device: str):
 
 def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, progress: bool = True) -> dict:
     """generate -> train PVNet -> train Innovation -> evaluate, each resuming; on a CPU the budget unit first
-    (:func:`innovcnn.nets.budget.recorded_unit`), so that the report gives training budgets in units."""
+    (:func:`innovcnn.nets.budget.recorded_unit`), so that the report gives training budgets in units, and, where
+    this run measured it, again after training (:func:`innovcnn.nets.budget.remeasure_unit`: the mean of both)."""
     from datagen.run.generate import generate
 
-    from .nets.budget import recorded_unit
+    from .nets.budget import read_unit, recorded_unit, remeasure_unit
     from .nets.checkpoints import resolve_device
     sections = load_sections(cfg, where)            # fail on a bad section before hours of generation
     pv = sections.pvnet
@@ -317,6 +318,7 @@ def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, pro
     t0 = time.perf_counter()
     timings = {}
     rank, wait = _ddp_wait_group(device or pv.device)
+    fresh_unit = rank == 0 and read_unit(runs) is None      # this run measures the unit (not a resumed one)
     unit = recorded_unit(runs, resolve_device(device or pv.device)) if rank == 0 else None
     if rank == 0:                                   # under torchrun only rank 0 generates; the others wait
         gen_summary = generate(cfg, out=data, resume=True, progress=progress)
@@ -332,6 +334,8 @@ def run_pipeline(cfg: PipelineConfig, where: str, device: str | None = None, pro
     timings["train_innov_s"] = round(time.perf_counter() - t, 1)
     if rank != 0:                                   # evaluation and the report are rank 0's
         return {"report": None, "timings": timings, "summaries": [], "rank": rank}
+    if unit and fresh_unit:                         # measured again after training: the mean of both
+        unit = remeasure_unit(runs, unit)
     t = time.perf_counter()
     rep = evaluate_stage(cfg, data, runs, device=device, where=where, progress=progress,
                          extra_settings={"timings": timings}, sections=sections)

@@ -165,3 +165,15 @@ def test_the_unit_of_a_runs_folder_is_kept(tmp_path, monkeypatch):
     (tmp_path / B.UNIT_FILE).write_text(json.dumps(rec))
     monkeypatch.setattr(B, "measure_unit_ms", lambda: 500.0)
     assert B.recorded_unit(tmp_path, "cpu") == 500.0 and B.read_unit(tmp_path)["cpu"] == B.cpu_model()
+
+
+def test_the_unit_measured_again_is_the_mean_of_both(tmp_path, monkeypatch):
+    """A run that measured the unit at its start measures it again after training and records the mean, with
+    both measurements beside it, and the runs that follow read the mean."""
+    B.write_unit(tmp_path, 500.0)
+    monkeypatch.setattr(B, "measure_unit_ms", lambda: 700.0)
+    assert B.remeasure_unit(tmp_path, 500.0) == 600.0
+    rec = B.read_unit(tmp_path)
+    assert rec["unit_ms"] == 600.0 and rec["measurements_ms"] == [500.0, 700.0]
+    monkeypatch.setattr(B, "measure_unit_ms", lambda: pytest.fail("measured again"))
+    assert B.recorded_unit(tmp_path, "cpu") == 600.0

@@ -25,7 +25,8 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 __all__ = ["UNIT_STEP", "cpu_model", "available_cores", "cores_per_rank", "resolve_threads", "measure_unit_ms",
-           "budget_record", "write_unit", "read_unit", "recorded_unit", "UNIT_FILE", "format_budget", "with_units"]
+           "budget_record", "write_unit", "remeasure_unit", "read_unit", "recorded_unit", "UNIT_FILE",
+           "format_budget", "with_units"]
 
 #: the reference step of the budget unit
 UNIT_STEP = {"model": "pvnet", "height": 96, "width": 128, "net_width": 0.5, "batch": 16, "num_keypoints": 9,
@@ -103,12 +104,15 @@ def measure_unit_ms(steps: int = 6, warmup: int = 2, threads: int | None = None)
         torch.set_num_threads(before)
 
 
-def write_unit(runs: str | Path, unit_ms: float) -> Path:
-    """Record this machine's unit in ``RUNS/budget_unit.json`` (the ms, the CPU, the cores, when)."""
+def write_unit(runs: str | Path, unit_ms: float, measurements: list[float] | None = None) -> Path:
+    """Record this machine's unit in ``RUNS/budget_unit.json`` (the ms, the CPU, the cores, when);
+    ``measurements``: the single measurements (ms) that ``unit_ms`` is the mean of, recorded beside it."""
     from datagen.bop.files import atomic_write_bytes
     p = Path(runs) / UNIT_FILE
     rec = {"unit_ms": round(float(unit_ms), 1), "cpu": cpu_model(), "cores": available_cores(),
            "step": UNIT_STEP, "measured": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    if measurements:
+        rec["measurements_ms"] = [round(float(m), 1) for m in measurements]
     atomic_write_bytes(p, (json.dumps(rec, indent=1) + "\n").encode())
     return p
 
@@ -140,6 +144,19 @@ def recorded_unit(runs: str | Path, device) -> float | None:
     write_unit(runs, ms)
     log.info("budget unit on this machine: %.0f ms (eager fp32 channels_last PVNet step, 96x128, batch 16)", ms)
     return ms
+
+
+def remeasure_unit(runs: str | Path, first_ms: float) -> float:
+    """The unit measured again (at the end of a run's training) and recorded as the mean of ``first_ms`` and
+    this measurement, both kept in the record: a shared machine's speed drifts over a run (on the 2-core AMD
+    EPYC of this project the same step measured 566 ms at one run's start and 740-790 ms 30 minutes later), so a
+    unit taken at one moment alone would misstate the run's budget in units. Returns the mean (ms)."""
+    second = measure_unit_ms()
+    mean = 0.5 * (float(first_ms) + second)
+    write_unit(runs, mean, [first_ms, second])
+    log.info("budget unit measured again: %.0f ms (at the start %.0f ms); the run's unit: their mean, %.0f ms",
+             second, first_ms, mean)
+    return mean
 
 
 def budget_record(steps: int, train_s: float, threads: int, precision: str, compiled: bool, device: str,
