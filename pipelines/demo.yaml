@@ -34,7 +34,7 @@ val: {count: 100}
 test: {count: 100}
 generate: {workers: 2, scene_size: 200, shard_size: 50}
 pvnet:
-  max_steps: 700
+  max_steps: 1100
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
@@ -46,7 +46,7 @@ pvnet:
   width: 128
   net_width: 0.5
   val_every: 0
-  val_every_steps: 350
+  val_every_steps: 550
   val_images: 50
   num_workers: 0
   num_threads: 0
@@ -55,7 +55,7 @@ pvnet:
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
   zoom: {prob: 0.7, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
 innov:
-  max_steps: 400
+  max_steps: 200
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
