@@ -2,6 +2,7 @@
 
     python bench/generate_throughput.py [--pipeline pipelines/demo.yaml] [--images 1000] [--workers 2]
     python bench/generate_throughput.py --full      # the default per-object job: 10,000 rendered + 10,000 fused
+    python bench/generate_throughput.py --split train_physics [--views 25]   # physics scenes against rendered
 
 Prints rendered images/s of `datagen generate` (the library call behind it; runs after a first equal run,
 so worker start-up is not counted, as in a long job; the first run's rate is printed too), the rate of a bare
@@ -9,12 +10,20 @@ loop in the same run (render + JPEG encode only, same mesh, same worker count, t
 workers), their ratio, and fused images/s. Generate and bare loop run --repeat times, interleaved; the best of
 each is compared (the machine's other load only slows a run down). --full also prints a table for 1 and 2
 workers on a smaller job.
+
+``--split train_physics``: the physics split (every object of the pipeline in each scene, ``--views`` images a
+scene, the pipeline's ``train_physics`` settings otherwise) against the rendered split in the same run,
+interleaved, --images each, all files written; and the share of the workers' time spent making the scenes
+(the sum of ``wall_s`` of the scenes' ``scene_physics.json``: drawing, simulating and checking, retries
+included) and the attempts a scene took. The convex decompositions are made once, before the timing, and
+shared by the runs (``DATAGEN_COLLISION_CACHE``).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import shutil
 import sys
@@ -58,15 +67,52 @@ def bare_loop(cfg, obj_id: int, n: int, workers: int) -> float:
         return n / (time.perf_counter() - t0)
 
 
-def job(cfg, rendered: int, fused: int, workers: int, obj_id: int, out: Path) -> dict:
+def job(cfg, rendered: int, fused: int, workers: int, obj_id: int, out: Path, physics: int = 0,
+        views: int = 25) -> dict:
     c = dataclasses.replace(cfg, train_render=dataclasses.replace(cfg.train_render, count=rendered),
                             train_fuse=dataclasses.replace(cfg.train_fuse, count=fused),
                             test=dataclasses.replace(cfg.test, count=0),
                             val=dataclasses.replace(cfg.val, count=0),
+                            train_physics=dataclasses.replace(cfg.train_physics, count=physics, views=views),
                             generate=dataclasses.replace(cfg.generate, workers=workers))
     if out.exists():
         shutil.rmtree(out)
-    return generate(c, out=out, objects=[obj_id] if fused == 0 else None, progress=False)
+    return generate(c, out=out, objects=[obj_id] if fused == 0 and not physics else None, progress=False)
+
+
+def physics_records(out: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted((out / "train_physics").glob("*/scene_physics.json"))]
+
+
+def physics_bench(cfg, args, tmp: Path, obj: int) -> None:
+    """The physics split against the rendered split, interleaved, the best of --repeat each."""
+    import numpy as np
+    os.environ.setdefault("DATAGEN_COLLISION_CACHE", str(tmp / "collision_cache"))
+    n = args.images
+    job(cfg, n // 4, 0, args.workers, obj, tmp / "cold_render")                 # worker start-up, contexts
+    job(cfg, 0, 0, args.workers, obj, tmp / "cold_physics", physics=2 * args.views, views=args.views)
+    rendered, phys, share, attempts = [], [], [], []
+    for r in range(args.repeat):
+        settle(tmp)
+        s = job(cfg, n, 0, args.workers, obj, tmp / f"render{r}")
+        rendered.append(n / s["phase_seconds"]["render"])
+        settle(tmp)
+        out = tmp / f"physics{r}"
+        s = job(cfg, 0, 0, args.workers, obj, out, physics=n, views=args.views)
+        secs = s["phase_seconds"]["render"]
+        phys.append(n / secs)
+        recs = physics_records(out)
+        share.append(sum(rec["wall_s"] for rec in recs) / (secs * args.workers))
+        attempts += [rec["attempts"] for rec in recs]
+    best_r, best_p = max(rendered), max(phys)
+    print(f"rendered split: {best_r:.1f} images/s, best of {args.repeat} ({', '.join(f'{v:.1f}' for v in rendered)})")
+    print(f"physics split ({args.views} views a scene, {len(cfg.objects)} objects, "
+          f"{cfg.train_physics.placement}): {best_p:.1f} images/s, best of {args.repeat} "
+          f"({', '.join(f'{v:.1f}' for v in phys)}); all files written")
+    print(f"ratio physics / rendered: {best_p / best_r:.2f} (target >= 0.5)")
+    print(f"share of the workers' time making the scenes (physics, checks, retries): "
+          f"{', '.join(f'{100 * v:.1f}%' for v in share)}; attempts a scene: mean {np.mean(attempts):.2f}, "
+          f"max {max(attempts)} ({len(attempts)} scenes)")
 
 
 def settle(tmp: Path) -> None:
@@ -87,6 +133,9 @@ def main() -> None:
     ap.add_argument("--full", action="store_true")
     ap.add_argument("--dir", default=None, help="where the generated sets are written (default: the system's "
                                                  "temporary folder)")
+    ap.add_argument("--split", default="train_render", choices=["train_render", "train_physics"],
+                    help="train_physics: the physics split against the rendered split")
+    ap.add_argument("--views", type=int, default=25, help="views a physics scene (--split train_physics)")
     args = ap.parse_args()
     cfg = load_pipeline(args.pipeline)
     obj = cfg.objects[0].id
@@ -94,6 +143,9 @@ def main() -> None:
     try:
         print(f"pipeline {args.pipeline}, {cfg.camera.width}x{cfg.camera.height}, object {obj}, "
               f"{args.workers} workers, {os.cpu_count()} cores")
+        if args.split == "train_physics":
+            physics_bench(cfg, args, tmp, obj)
+            return
         # the first run starts the loky workers and builds each worker's context (meshes, keypoints, renderer
         # objects, background pool); the second, same settings into another folder, is the steady state of a
         # long job

@@ -26,8 +26,13 @@ class Instance:
 
 @dataclass
 class Frame:
-    """One image: rgb (H, W, 3) uint8 RGB, depth (H, W) float32 mm (0: none) or None, K (3, 3)."""
+    """One image: rgb (H, W, 3) uint8 RGB, depth (H, W) float32 mm (0: none) or None, K (3, 3). An image with a
+    world frame (a physics scene) has its camera pose ``R_w2c`` (3, 3), ``t_w2c`` (3,) mm (``X_c = R_w2c @ X_w +
+    t_w2c``; the world has z up, the ground plane at z = 0) and its scene's record (``scene_physics.json``)."""
     rgb: np.ndarray
     K: np.ndarray
     instances: list = field(default_factory=list)
     depth: np.ndarray | None = None
+    R_w2c: np.ndarray | None = None
+    t_w2c: np.ndarray | None = None
+    scene_record: dict | None = None

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from datagen.cli import run_cli, setup_logging
 
@@ -41,7 +42,7 @@ def cmd_evaluate(args) -> int:
     from .pipeline import evaluate_stage, runs_root
     cfg = _load(args)
     runs = runs_root(cfg, args.runs)
-    over = {}
+    over: dict[str, Any] = {}
     if args.test_data:
         over["data"] = {"root": str(Path(args.test_data).resolve()),
                         "split": args.split or (cfg.evaluate or {}).get("split", "test")}
@@ -123,7 +124,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="count", default=0)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars, warnings only")
     sub = p.add_subparsers(dest="command", required=True)
+    for add in (_add_train, _add_evaluate, _add_ablate, _add_predict, _add_run):
+        add(sub)
+    return p
 
+
+def _add_train(sub) -> None:
     t = sub.add_parser("train", help="train PVNet or the Innovation CNN, one model per object")
     t.add_argument("pipeline")
     t.add_argument("--model", choices=["pvnet", "innov"], required=True)
@@ -135,6 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="delete the object's run (checkpoint, metrics, done marker) and train from scratch")
     t.set_defaults(fn=cmd_train)
 
+
+def _add_evaluate(sub) -> None:
     e = sub.add_parser("evaluate", help="evaluate on the test split and write the report")
     e.add_argument("pipeline")
     e.add_argument("--data", default=None)
@@ -156,6 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--bop-dataset", default=None, help="DATASET in the CSV names (default: the data folder's name)")
     e.set_defaults(fn=cmd_evaluate)
 
+
+def _add_ablate(sub) -> None:
     a = sub.add_parser("ablate", help="train and score the Innovation CNN variants of the 'ablation' section")
     a.add_argument("pipeline")
     a.add_argument("--data", default=None)
@@ -163,6 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--device", choices=["cpu", "cuda"], default=None)
     a.set_defaults(fn=cmd_ablate)
 
+
+def _add_predict(sub) -> None:
     pr = sub.add_parser("predict", help="estimate poses on new images with the trained models")
     pr.add_argument("pipeline")
     pr.add_argument("images", nargs="+", metavar="IMAGE_OR_DIR")
@@ -178,11 +190,12 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--device", choices=["cpu", "cuda"], default=None)
     pr.set_defaults(fn=cmd_predict)
 
+
+def _add_run(sub) -> None:
     r = sub.add_parser("run", help="generate, train both models, evaluate; every stage resumes")
     r.add_argument("pipeline")
     r.add_argument("--device", choices=["cpu", "cuda"], default=None)
     r.set_defaults(fn=cmd_run)
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -209,14 +209,21 @@ def evaluate_stage(cfg: PipelineConfig, data: Path, runs: Path, report_dir: Path
                 **(extra_settings or {})}
     rep = write_report(results, report_dir, settings, names)
     if bop_results is not None:
-        from .eval.bop_results import result_name, rows_from_evaluation, write_bop19_csv
-        files = []
-        for model, method in (("pvnet", "pvnet"), ("innov", "pvnet-innov")):
-            if any(r.get(model) for r in results):
-                files.append(str(write_bop19_csv(Path(bop_results) / result_name(
-                    method, bop_dataset or Path(data).name, ev.split), rows_from_evaluation(results, model))))
-        rep["bop_results"] = files
+        rep["bop_results"] = _write_bop_results(results, Path(bop_results), bop_dataset or Path(data).name,
+                                                ev.split)
     return rep
+
+
+def _write_bop_results(results: list, folder: Path, dataset: str, split: str) -> list[str]:
+    """Write the BOP19 CSVs of PVNet and PVNet + Innovation (of the models that were evaluated) into
+    ``folder``; returns their paths."""
+    from .eval.bop_results import result_name, rows_from_evaluation, write_bop19_csv
+    files = []
+    for model, method in (("pvnet", "pvnet"), ("innov", "pvnet-innov")):
+        if any(r.get(model) for r in results):
+            files.append(str(write_bop19_csv(folder / result_name(method, dataset, split),
+                                             rows_from_evaluation(results, model))))
+    return files
 
 
 def _output_folder(folder: str | Path | None, what: str) -> None:

@@ -224,8 +224,7 @@ def ransac_voting(
             info[name][good] = value
     if not return_info:
         return kpts, cov
-    info["reasons"] = _reasons(counts, bad, min_pixels)
-    return kpts, cov, info
+    return kpts, cov, {**info, "reasons": _reasons(counts, bad, min_pixels)}
 
 
 def _vote(lins, vals, W, K, pairs, *, num_hyp, thresh, max_rounds, confidence, max_pixels, refit_pixels,
@@ -238,21 +237,53 @@ def _vote(lins, vals, W, K, pairs, *, num_hyp, thresh, max_rounds, confidence, m
     """
     G = len(lins)
     R = G * K
-    dtype, device = vals[0].dtype, vals[0].device
     tan_t = math.sqrt(1.0 - thresh * thresh) / thresh
+    if pairs is None:  # with pairs: all pixels, in order
+        _subsample(lins, vals, max_pixels, refit_pixels, generator)
+    pts, vec, usable, centre, n = _pack(lins, vals, W, K)
 
-    # Images with more than max_pixels mask pixels keep a random subset of refit_pixels of them, in random
-    # order: the first max_pixels count inliers, all of them serve the refit. With pairs: all, in order.
-    if pairs is None:
-        for g in range(G):
-            n_g = lins[g].numel()
-            if n_g > max_pixels:
-                keep = torch.randperm(n_g, generator=generator, device=device)
-                if refit_pixels is not None:
-                    keep = keep[:max(refit_pixels, max_pixels)]
-                lins[g], vals[g] = lins[g][keep], vals[g][:, keep]
+    # Counting pixels: the first S slots (all pixels with pairs, else a random max_pixels).
+    P = pts.shape[-1]
+    S = P if pairs is not None else min(P, max_pixels)
+    n_sub = torch.clamp_max(n, S)
+    ps, vs, us = pts[..., :S], vec[..., :S], usable[..., :S]
+    coef = _wedge_coef(ps[:, None, 0], ps[:, None, 1], vs[:, :, 0], vs[:, :, 1], us, tan_t).reshape(6, R, 1, S)
+    best_cnt, best_h, rounds, pool_h, pool_c = _ransac(
+        ps, vs.reshape(R, 2, S), coef, n_sub, n, K, pairs, num_hyp=num_hyp, max_rounds=max_rounds,
+        confidence=confidence, chunk_elems=chunk_elems, generator=generator)
 
-    # Pack each image's pixels into P slots; padding slots have v = 0 and are never usable.
+    kpt, n_inl = _refit(best_h.view(G, K, 2), pts, vec, usable, tan_t, refine_iters, refine_tol, chunk_elems)
+    cov = _hypothesis_cov(pool_h, pool_c, best_cnt, R, cov_min_ratio, cov_floor).view(G, K, 2, 2)
+    kpt = kpt + centre[:, None]
+    lost = (best_cnt <= 0).view(G, K)
+    kpt = torch.where(lost[..., None], torch.full_like(kpt, float("nan")), kpt)
+    cov = torch.where(lost[..., None, None], torch.full_like(cov, float("nan")), cov)
+    return kpt, cov, n_inl, best_cnt.clamp_min(0).view(G, K), rounds.view(G, K)
+
+
+def _subsample(lins, vals, max_pixels, refit_pixels, generator) -> None:
+    """In place: images with more than max_pixels mask pixels keep a random subset of refit_pixels of them
+    (all of them where refit_pixels is None), in random order: the first max_pixels count inliers, all of them
+    serve the refit."""
+    device = vals[0].device
+    for g in range(len(lins)):
+        n_g = lins[g].numel()
+        if n_g > max_pixels:
+            keep = torch.randperm(n_g, generator=generator, device=device)
+            if refit_pixels is not None:
+                keep = keep[:max(refit_pixels, max_pixels)]
+            lins[g], vals[g] = lins[g][keep], vals[g][:, keep]
+
+
+def _pack(lins, vals, W, K):
+    """Each image's pixels packed into P slots; padding slots have v = 0 and are never usable.
+
+    Returns pts (G, 2, P) px centred on each image's pixel mean (for float32 precision; 0 in padding), vec
+    (G, K, 2, P) unit vectors (0 where unusable), usable (G, K, P) bool, the centres (G, 2) px and the pixel
+    counts n (G,).
+    """
+    G = len(lins)
+    dtype, device = vals[0].dtype, vals[0].device
     n_list = [int(lin.numel()) for lin in lins]
     n = torch.tensor(n_list, device=device)
     P = max(n_list)
@@ -268,15 +299,20 @@ def _vote(lins, vals, W, K, pairs, *, num_hyp, thresh, max_rounds, confidence, m
     norm = torch.hypot(vec[:, :, 0], vec[:, :, 1])  # (G, K, P)
     usable = norm > _MIN_NORM
     vec = vec * (usable / norm.clamp_min(_MIN_NORM))[:, :, None]
+    return pts, vec, usable, centre, n
 
-    # Counting pixels: the first S slots (all pixels with pairs, else a random max_pixels).
-    S = P if pairs is not None else min(P, max_pixels)
-    n_sub = torch.clamp_max(n, S)
-    ps, vs, us = pts[..., :S], vec[..., :S], usable[..., :S]
-    coef = _wedge_coef(ps[:, None, 0], ps[:, None, 1], vs[:, :, 0], vs[:, :, 1], us, tan_t).reshape(6, R, 1, S)
-    vs = vs.reshape(R, 2, S)
+
+def _ransac(ps, vs, coef, n_sub, n, K, pairs, *, num_hyp, max_rounds, confidence, chunk_elems, generator):
+    """The RANSAC rounds of R = G * K rows (image, keypoint) on the counting pixels.
+
+    ps: (G, 2, S) centred px; vs: (R, 2, S) unit vectors; coef: (6, R, 1, S) (:func:`_wedge_coef`); n_sub:
+    (G,) counting pixels of each image; n: (G,) all its pixels (named where ``pairs`` is out of range).
+    Returns the best counts (R,) int64 (-1: no valid hypothesis), best hypotheses (R, 2), rounds run (R,),
+    and every round's (rows, hypotheses) and counts (for :func:`_hypothesis_cov`).
+    """
+    R, _, S = vs.shape
+    dtype, device = vs.dtype, vs.device
     img_of_row = torch.arange(R, device=device) // K
-
     M = pairs.shape[2] if pairs is not None else num_hyp
     m_blk = max(1, min(M, chunk_elems // S))
     r_blk = max(1, chunk_elems // (m_blk * S))
@@ -300,17 +336,8 @@ def _vote(lins, vals, W, K, pairs, *, num_hyp, thresh, max_rounds, confidence, m
             if bool(((ii < 0) | (jj < 0) | (ii >= m_r) | (jj >= m_r)).any()):
                 raise ValueError(f"hyp_pairs holds an index outside the images' mask pixels (counts {n.tolist()})")
         else:
-            ii = (torch.rand((A, M), generator=generator, device=device, dtype=dtype) * m_r).long()
-            ii = torch.minimum(ii, m_r - 1)
-            jj = (torch.rand((A, M), generator=generator, device=device, dtype=dtype) * (m_r - 1)).long()
-            jj = (ii + 1 + torch.minimum(jj, m_r - 2)) % m_r
-        img = img_of_row[rows][:, None]
-        pi, pj = ps[img, :, ii], ps[img, :, jj]  # (A, M, 2)
-        vi, vj = vs[rows[:, None], :, ii], vs[rows[:, None], :, jj]
-        den = _cross(vi, vj)
-        ok_h = den.abs() > _MIN_SIN  # the two lines intersect
-        s = _cross(pj - pi, vj) / torch.where(ok_h, den, torch.ones_like(den))
-        hyp = torch.where(ok_h[..., None], pi + s[..., None] * vi, torch.zeros_like(pi))  # (A, M, 2)
+            ii, jj = _draw_pairs(m_r, M, generator, dtype)
+        hyp, ok_h = _intersections(ps, vs, rows, img_of_row[rows][:, None], ii, jj)
         cnt = _count(hyp, coef, rows, buf_u, buf_w, r_blk, m_blk)
         cnt = torch.where(ok_h, cnt, torch.full_like(cnt, -1))
         pool_h.append((rows, hyp))
@@ -324,14 +351,28 @@ def _vote(lins, vals, W, K, pairs, *, num_hyp, thresh, max_rounds, confidence, m
         n_drawn += M
         w = best_cnt[rows].clamp_min(0).to(torch.float64) / m_r[:, 0].to(torch.float64)
         active[rows[1.0 - (1.0 - w * w) ** n_drawn > confidence]] = False
+    return best_cnt, best_h, rounds, pool_h, pool_c
 
-    kpt, n_inl = _refit(best_h.view(G, K, 2), pts, vec, usable, tan_t, refine_iters, refine_tol, chunk_elems)
-    cov = _hypothesis_cov(pool_h, pool_c, best_cnt, R, cov_min_ratio, cov_floor).view(G, K, 2, 2)
-    kpt = kpt + centre[:, None]
-    lost = (best_cnt <= 0).view(G, K)
-    kpt = torch.where(lost[..., None], torch.full_like(kpt, float("nan")), kpt)
-    cov = torch.where(lost[..., None, None], torch.full_like(cov, float("nan")), cov)
-    return kpt, cov, n_inl, best_cnt.clamp_min(0).view(G, K), rounds.view(G, K)
+
+def _draw_pairs(m_r, M, generator, dtype):
+    """M random pairs (ii, jj), each (A, M) int64, of distinct pixel indices below each row's count m_r (A, 1)."""
+    A, device = m_r.shape[0], m_r.device
+    ii = (torch.rand((A, M), generator=generator, device=device, dtype=dtype) * m_r).long()
+    ii = torch.minimum(ii, m_r - 1)
+    jj = (torch.rand((A, M), generator=generator, device=device, dtype=dtype) * (m_r - 1)).long()
+    jj = (ii + 1 + torch.minimum(jj, m_r - 2)) % m_r
+    return ii, jj
+
+
+def _intersections(ps, vs, rows, img, ii, jj):
+    """Hypotheses (A, M, 2): where the lines of the pixel pairs (ii, jj) (A, M) of rows ``rows`` (A,), images
+    ``img`` (A, 1), cross; and (A, M) whether they do (else the hypothesis is (0, 0))."""
+    pi, pj = ps[img, :, ii], ps[img, :, jj]  # (A, M, 2)
+    vi, vj = vs[rows[:, None], :, ii], vs[rows[:, None], :, jj]
+    den = _cross(vi, vj)
+    ok_h = den.abs() > _MIN_SIN  # the two lines intersect
+    s = _cross(pj - pi, vj) / torch.where(ok_h, den, torch.ones_like(den))
+    return torch.where(ok_h[..., None], pi + s[..., None] * vi, torch.zeros_like(pi)), ok_h
 
 
 def _count(hyp, coef, rows, buf_u, buf_w, r_blk, m_blk):
@@ -385,53 +426,64 @@ def _refit(hyp, pts, vec, usable, tan_t, refine_iters, refine_tol, chunk_elems, 
     for r0 in range(0, R, r_blk):
         rs = slice(r0, r0 + r_blk)
         p_rows = pts.index_select(0, img_of_row[rs])  # (k, 2, P): each row's image pixels
-        px, py = p_rows[:, 0], p_rows[:, 1]
-        vx, vy = vec[rs, 0], vec[rs, 1]
-        k = vx.shape[0]
-        coef = _wedge_coef(px, py, vx, vy, usable[rs], tan_t)  # (6, k, P)
-        # rows of sum(w n n^T) and sum(w n (n . p)), n = (-vy, vx) the normal: I - v v^T = n n^T
-        nrm = torch.stack([-vy, vx, torch.addcmul(vx * py, vy, px, value=-1.0)], 1)  # (k, 3, P)
-        lhs = torch.empty((k, 3, P), dtype=vx.dtype, device=device)
-        x = hyp[rs]
-        cnt_out = n_inl[rs]
-        live = torch.ones(k, dtype=torch.bool, device=device)
-        for it in range(refine_iters + 1):
-            hx, hy = x[:, 0:1], x[:, 1:2]
-            u = torch.addcmul(coef[2], coef[0], hx).addcmul_(coef[1], hy)  # inlier iff u > 0 and w > 0
-            w = torch.addcmul(coef[5], coef[3], hx).addcmul_(coef[4], hy)
-            wgt = torch.minimum(u, w).gt_(0)  # 1.0 on inliers, 0.0 elsewhere
-            cnt = wgt.sum(-1)
-            if it == 0:  # perpendicular least squares
-                torch.mul(nrm[:, :2], wgt[:, None], out=lhs[:, :2])
-                m = torch.bmm(lhs[:, :2], nrm.transpose(1, 2))  # (k, 2, 3): [A | b]
-                a11, a12, a22, b1, b2 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1], m[:, 0, 2], m[:, 1, 2]
-            else:  # Gauss-Newton on e = tan(angle from v to x - p) = cross / dot, de/dx ~ (-dy, dx) / r^2
-                # u + w = 2 tan_t dot(v, x - p) > 0 on inliers, w - u = 2 cross(v, x - p)
-                torch.div((w - u).mul_(tan_t), u.add_(w).clamp_min_(1e-30), out=lhs[:, 2])
-                dx, dy = hx - px, hy - py
-                q = wgt.div_(torch.addcmul(dx * dx, dy, dy).clamp_min_(1e-12))  # inlier / r^2
-                torch.mul(dy, q, out=lhs[:, 0]).neg_()
-                torch.mul(dx, q, out=lhs[:, 1])
-                m = torch.bmm(lhs[:, :2], lhs.transpose(1, 2))  # (k, 2, 3): [J^T J | J^T e]
-                a11, a12, a22 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
-                # x_new = x - H^-1 g, written as H x_new = H x - g to share the solve below
-                b1 = a11 * x[:, 0] + a12 * x[:, 1] - m[:, 0, 2]
-                b2 = a12 * x[:, 0] + a22 * x[:, 1] - m[:, 1, 2]
-            det = a11 * a22 - a12 * a12
-            ok = (det > 1e-8 * (a11 + a22) ** 2) & (cnt >= 2)
-            safe = torch.where(ok, det, torch.ones_like(det))
-            x_new = torch.stack([(a22 * b1 - a12 * b2) / safe, (a11 * b2 - a12 * b1) / safe], -1)
-            move = ok & torch.isfinite(x_new).all(-1) & live
-            x_new = torch.where(move[:, None], x_new, x)
-            cnt_out = torch.where(live, cnt.to(torch.long), cnt_out)
-            if it:  # a keypoint stops once its step is below refine_tol
-                live = live & ((x_new - x).abs().amax(-1) >= refine_tol)
-            x = x_new
-            if early_exit and not bool(live.any()):
-                break
-        out[rs] = x
-        n_inl[rs] = cnt_out
+        out[rs], n_inl[rs] = _refit_rows(hyp[rs], n_inl[rs], p_rows[:, 0], p_rows[:, 1], vec[rs, 0], vec[rs, 1],
+                                         usable[rs], tan_t, refine_iters, refine_tol, early_exit)
     return out.view(G, K, 2), n_inl.view(G, K)
+
+
+def _refit_rows(x, cnt_out, px, py, vx, vy, usable, tan_t, refine_iters, refine_tol, early_exit):
+    """:func:`_refit` of one block of k rows: x (k, 2) the hypotheses, cnt_out (k,) the counts kept where no
+    step runs; px, py, vx, vy, usable (k, P) each row's pixels and vectors. Returns (k, 2) and (k,)."""
+    k, P = vx.shape
+    device = vx.device
+    coef = _wedge_coef(px, py, vx, vy, usable, tan_t)  # (6, k, P)
+    # rows of sum(w n n^T) and sum(w n (n . p)), n = (-vy, vx) the normal: I - v v^T = n n^T
+    nrm = torch.stack([-vy, vx, torch.addcmul(vx * py, vy, px, value=-1.0)], 1)  # (k, 3, P)
+    lhs = torch.empty((k, 3, P), dtype=vx.dtype, device=device)
+    live = torch.ones(k, dtype=torch.bool, device=device)
+    for it in range(refine_iters + 1):
+        hx, hy = x[:, 0:1], x[:, 1:2]
+        u = torch.addcmul(coef[2], coef[0], hx).addcmul_(coef[1], hy)  # inlier iff u > 0 and w > 0
+        w = torch.addcmul(coef[5], coef[3], hx).addcmul_(coef[4], hy)
+        wgt = torch.minimum(u, w).gt_(0)  # 1.0 on inliers, 0.0 elsewhere
+        cnt = wgt.sum(-1)
+        if it == 0:  # perpendicular least squares
+            torch.mul(nrm[:, :2], wgt[:, None], out=lhs[:, :2])
+            m = torch.bmm(lhs[:, :2], nrm.transpose(1, 2))  # (k, 2, 3): [A | b]
+            a11, a12, a22, b1, b2 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1], m[:, 0, 2], m[:, 1, 2]
+        else:  # Gauss-Newton on the angular residuals
+            a11, a12, a22, b1, b2 = _gauss_newton_system(x, u, w, wgt, px, py, lhs, tan_t)
+        det = a11 * a22 - a12 * a12
+        ok = (det > 1e-8 * (a11 + a22) ** 2) & (cnt >= 2)
+        safe = torch.where(ok, det, torch.ones_like(det))
+        x_new = torch.stack([(a22 * b1 - a12 * b2) / safe, (a11 * b2 - a12 * b1) / safe], -1)
+        move = ok & torch.isfinite(x_new).all(-1) & live
+        x_new = torch.where(move[:, None], x_new, x)
+        cnt_out = torch.where(live, cnt.to(torch.long), cnt_out)
+        if it:  # a keypoint stops once its step is below refine_tol
+            live = live & ((x_new - x).abs().amax(-1) >= refine_tol)
+        x = x_new
+        if early_exit and not bool(live.any()):
+            break
+    return x, cnt_out
+
+
+def _gauss_newton_system(x, u, w, wgt, px, py, lhs, tan_t):
+    """One Gauss-Newton step's system on e = tan(angle from v to x - p) = cross / dot, de/dx ~ (-dy, dx) / r^2,
+    as (a11, a12, a22, b1, b2) of H x_new = H x - g; overwrites u, wgt and lhs (the workspace)."""
+    # u + w = 2 tan_t dot(v, x - p) > 0 on inliers, w - u = 2 cross(v, x - p)
+    hx, hy = x[:, 0:1], x[:, 1:2]
+    torch.div((w - u).mul_(tan_t), u.add_(w).clamp_min_(1e-30), out=lhs[:, 2])
+    dx, dy = hx - px, hy - py
+    q = wgt.div_(torch.addcmul(dx * dx, dy, dy).clamp_min_(1e-12))  # inlier / r^2
+    torch.mul(dy, q, out=lhs[:, 0]).neg_()
+    torch.mul(dx, q, out=lhs[:, 1])
+    m = torch.bmm(lhs[:, :2], lhs.transpose(1, 2))  # (k, 2, 3): [J^T J | J^T e]
+    a11, a12, a22 = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
+    # x_new = x - H^-1 g, written as H x_new = H x - g to share the least squares' solve
+    b1 = a11 * x[:, 0] + a12 * x[:, 1] - m[:, 0, 2]
+    b2 = a12 * x[:, 0] + a22 * x[:, 1] - m[:, 1, 2]
+    return a11, a12, a22, b1, b2
 
 
 def _hypothesis_cov(pool_h, pool_c, best_cnt, R, cov_min_ratio, cov_floor):

@@ -90,7 +90,7 @@ def test_val_split_is_written_like_test_with_other_images(val_dataset):
     assert summary["images"] == {"train_render": 4, "test": 3, "val": 3}
     assert [p.name for p in bop.list_scenes(root / "val")] == ["000000"]
     meta = yaml.safe_load((root / "dataset.yaml").read_text())
-    assert meta["config"]["val"] == {"count": 3}
+    assert meta["config"]["val"] == {"count": 3, "kind": "sampled"}
     val, test = bop.load_split(root / "val"), bop.load_split(root / "test")
     assert len(val) == len(test) == 3
     for v, t in zip(val, test):

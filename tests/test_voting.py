@@ -122,6 +122,69 @@ def _cross(a, b):
     return a[0] * b[1] - a[1] * b[0]
 
 
+def _ref_inliers(x, p, v, usable, thresh):
+    d = x[None] - p
+    r = np.linalg.norm(d, axis=1)
+    cos = np.divide((d * v).sum(1), r, out=np.zeros_like(r), where=r > 0)
+    return usable & (cos > thresh)
+
+
+def _ref_hypotheses(p, v, usable, pairs_k, thresh):
+    """The hypotheses (N, 2) of one keypoint's pixel pairs and their inlier counts (N,), -1 where degenerate."""
+    hyps, counts = [], []
+    for i, j in pairs_k:
+        den = _cross(v[i], v[j])
+        if abs(den) <= 1e-6:
+            hyps.append(np.zeros(2))
+            counts.append(-1)
+            continue
+        s = _cross(p[j] - p[i], v[j]) / den
+        h = p[i] + s * v[i]
+        hyps.append(h)
+        counts.append(int(_ref_inliers(h, p, v, usable, thresh).sum()))
+    return np.array(hyps), np.array(counts)
+
+
+def _ref_refit(x, p, v, usable, thresh, refine_iters, refine_tol):
+    """Least squares over the inlier lines of hypothesis x, then Gauss-Newton on the angular residuals;
+    returns the point and the inliers of the last refinement step."""
+    inl = _ref_inliers(x, p, v, usable, thresh)
+    A = np.zeros((2, 2))
+    b = np.zeros(2)
+    for q in np.nonzero(inl)[0]:
+        Pq = np.eye(2) - np.outer(v[q], v[q])
+        A += Pq
+        b += Pq @ p[q]
+    if np.linalg.det(A) > 1e-8 * np.trace(A) ** 2 and inl.sum() >= 2:
+        x = np.linalg.solve(A, b)
+    for _ in range(refine_iters):
+        inl = _ref_inliers(x, p, v, usable, thresh)
+        Hm = np.zeros((2, 2))
+        g = np.zeros(2)
+        for q in np.nonzero(inl)[0]:
+            d = x - p[q]
+            e = _cross(v[q], d) / (v[q] @ d)  # tan of the angle from v to d
+            J = np.array([-d[1], d[0]]) / (d @ d)
+            Hm += np.outer(J, J)
+            g += J * e
+        if np.linalg.det(Hm) > 1e-8 * np.trace(Hm) ** 2 and inl.sum() >= 2:
+            step = np.linalg.solve(Hm, g)
+            x = x - step
+            if np.abs(step).max() < refine_tol:
+                break
+        else:
+            break
+    return x, inl
+
+
+def _ref_cov(hyps, counts, best, cov_min_ratio, cov_floor):
+    keep = (counts > 0) & (counts >= cov_min_ratio * counts[best])
+    w = counts[keep].astype(np.float64)
+    mu = (w[:, None] * hyps[keep]).sum(0) / w.sum()
+    d = hyps[keep] - mu
+    return (w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0) / w.sum() + cov_floor * np.eye(2)
+
+
 def _reference(mask, field, pairs, thresh=0.99, cov_min_ratio=0.5, cov_floor=1e-2, refine_iters=5, refine_tol=1e-2):
     """One image: loops over keypoints and hypotheses; cosines computed directly."""
     ys, xs = np.nonzero(mask)
@@ -131,68 +194,19 @@ def _reference(mask, field, pairs, thresh=0.99, cov_min_ratio=0.5, cov_floor=1e-
     covs = np.full((K, 2, 2), np.nan)
     best_counts = np.zeros(K, np.int64)
     n_inliers = np.zeros(K, np.int64)
-
-    def inliers(x, v, usable):
-        d = x[None] - p
-        r = np.linalg.norm(d, axis=1)
-        cos = np.divide((d * v).sum(1), r, out=np.zeros_like(r), where=r > 0)
-        return usable & (cos > thresh)
-
     for k in range(K):
         v = np.stack([field[2 * k][ys, xs], field[2 * k + 1][ys, xs]], 1).astype(np.float64)
         nrm = np.linalg.norm(v, axis=1)
         usable = nrm > 1e-8
         v = np.where(usable[:, None], v / np.maximum(nrm, 1e-8)[:, None], 0.0)
-        hyps, counts = [], []
-        for i, j in pairs[k]:
-            den = _cross(v[i], v[j])
-            if abs(den) <= 1e-6:
-                hyps.append(np.zeros(2))
-                counts.append(-1)
-                continue
-            s = _cross(p[j] - p[i], v[j]) / den
-            h = p[i] + s * v[i]
-            hyps.append(h)
-            counts.append(int(inliers(h, v, usable).sum()))
-        hyps, counts = np.array(hyps), np.array(counts)
+        hyps, counts = _ref_hypotheses(p, v, usable, pairs[k], thresh)
         best = int(np.argmax(counts))
         best_counts[k] = max(counts[best], 0)
         if counts[best] <= 0:
             continue
-        x = hyps[best].copy()
-        inl = inliers(x, v, usable)
-        A = np.zeros((2, 2))
-        b = np.zeros(2)
-        for q in np.nonzero(inl)[0]:
-            Pq = np.eye(2) - np.outer(v[q], v[q])
-            A += Pq
-            b += Pq @ p[q]
-        if np.linalg.det(A) > 1e-8 * np.trace(A) ** 2 and inl.sum() >= 2:
-            x = np.linalg.solve(A, b)
-        for _ in range(refine_iters):
-            inl = inliers(x, v, usable)
-            Hm = np.zeros((2, 2))
-            g = np.zeros(2)
-            for q in np.nonzero(inl)[0]:
-                d = x - p[q]
-                e = _cross(v[q], d) / (v[q] @ d)  # tan of the angle from v to d
-                J = np.array([-d[1], d[0]]) / (d @ d)
-                Hm += np.outer(J, J)
-                g += J * e
-            if np.linalg.det(Hm) > 1e-8 * np.trace(Hm) ** 2 and inl.sum() >= 2:
-                step = np.linalg.solve(Hm, g)
-                x = x - step
-                if np.abs(step).max() < refine_tol:
-                    break
-            else:
-                break
+        kpts[k], inl = _ref_refit(hyps[best].copy(), p, v, usable, thresh, refine_iters, refine_tol)
         n_inliers[k] = inl.sum()  # the inliers of the last refinement step
-        kpts[k] = x
-        keep = (counts > 0) & (counts >= cov_min_ratio * counts[best])
-        w = counts[keep].astype(np.float64)
-        mu = (w[:, None] * hyps[keep]).sum(0) / w.sum()
-        d = hyps[keep] - mu
-        covs[k] = (w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0) / w.sum() + cov_floor * np.eye(2)
+        covs[k] = _ref_cov(hyps, counts, best, cov_min_ratio, cov_floor)
     return kpts, covs, best_counts, n_inliers
 
 

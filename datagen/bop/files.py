@@ -18,6 +18,7 @@ def atomic_write_bytes(path: str | Path, data: bytes, unique: bool = False) -> N
     temporary file. The rename replaces a symbolic link at ``path`` itself, never the file it points to."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    tmp: str | Path                        # a Path, or mkstemp's str name
     if not unique:
         tmp = path.with_name(path.name + ".tmp")
         if os.path.lexists(tmp):           # a stale temporary file, or a link there: never write through it

@@ -24,7 +24,7 @@ from ..errors import DatagenError
 from .files import atomic_write_text
 
 __all__ = [
-    "BopError", "SCENE_JSON", "scene_dir", "rgb_path", "depth_path", "mask_path", "mask_visib_path", "dump_json",
+    "BopError", "SCENE_JSON", "SCENE_RECORD", "scene_dir", "rgb_path", "depth_path", "mask_path", "mask_visib_path", "dump_json",
     "load_json", "write_json_atomic", "gt_entry", "camera_entry", "load_scene_gt", "load_scene_camera",
     "load_scene_gt_info", "load_scene_kpts", "load_models_info", "load_keypoints", "load_camera",
     "ImageRecord", "InstanceRecord", "list_scenes", "iter_scene", "iter_split", "load_split",
@@ -39,6 +39,9 @@ class BopError(DatagenError, ValueError):
 #: "info": [...], "kpts": [...]}, what :func:`datagen.bop.writer.write_frame` returns and a shard's marker holds)
 SCENE_JSON = {"scene_gt.json": "gt", "scene_camera.json": "camera", "scene_gt_info.json": "info",
               "scene_kpts.json": "kpts"}
+
+#: the per-scene record of a physics scene (attempts, the checks, simulated and wall seconds): one JSON mapping
+SCENE_RECORD = "scene_physics.json"
 
 
 # ------------------------------------------------------------------------------------------------ paths
@@ -146,9 +149,16 @@ def gt_entry(R_m2c: np.ndarray, t_m2c: np.ndarray, obj_id: int) -> dict:
             "obj_id": int(obj_id)}
 
 
-def camera_entry(K: np.ndarray, depth_scale: float) -> dict:
-    """One ``scene_camera.json`` entry: cam_K (9 floats row-major), depth_scale (mm per unit)."""
-    return {"cam_K": [float(v) for v in np.asarray(K, np.float64).reshape(9)], "depth_scale": float(depth_scale)}
+def camera_entry(K: np.ndarray, depth_scale: float, R_w2c: np.ndarray | None = None,
+                 t_w2c: np.ndarray | None = None) -> dict:
+    """One ``scene_camera.json`` entry: cam_K (9 floats row-major), depth_scale (mm per unit) and, where the
+    image has a world frame (physics scenes), BOP's optional cam_R_w2c (9 floats, row-major) and cam_t_w2c (mm):
+    ``X_c = R_w2c @ X_w + t_w2c``."""
+    entry = {"cam_K": [float(v) for v in np.asarray(K, np.float64).reshape(9)], "depth_scale": float(depth_scale)}
+    if R_w2c is not None:
+        entry["cam_R_w2c"] = [float(v) for v in np.asarray(R_w2c, np.float64).reshape(9)]
+        entry["cam_t_w2c"] = [float(v) for v in np.asarray(t_w2c, np.float64).reshape(3)]
+    return entry
 
 
 def load_scene_gt(path: str | Path) -> dict[int, list[dict]]:

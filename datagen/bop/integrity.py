@@ -111,13 +111,29 @@ def _rel(p: Path, root: Path | None) -> str:
         return str(p)
 
 
+def _json_problems(path: Path, root: Path | None) -> list[str]:
+    """[] when ``path`` holds a JSON mapping, else the one problem ("missing", "unreadable (...)")."""
+    try:
+        if not isinstance(json.loads(path.read_text()), dict):
+            raise ValueError("not a mapping")
+    except FileNotFoundError:
+        return [f"{_rel(path, root)}: missing"]
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        return [f"{_rel(path, root)}: unreadable ({' '.join(str(exc).split())[:120]})"]
+    return []
+
+
 def check_scene(scene: Path, depth: bool, decode: bool = False, size: tuple[int, int] | None = None,
-                root: Path | None = None) -> SceneCheck:
+                root: Path | None = None, record: bool = False) -> SceneCheck:
     """Check a finished scene folder: its four JSON files parse and list the same images, and every image's
-    files (from scene_gt.json) pass :func:`file_problem`. ``depth``: images have depth files. Problem texts
-    name the file relative to ``root`` (when given)."""
+    files (from scene_gt.json) pass :func:`file_problem`. ``depth``: images have depth files. ``record``: the
+    scene is a physics scene, whose ``scene_physics.json`` must be a JSON mapping (a scene that is not may
+    hold one too; it is checked where present). Problem texts name the file relative to ``root`` (when
+    given)."""
     scene = Path(scene)
     res = SceneCheck()
+    if record or (scene / bop.SCENE_RECORD).exists():
+        res.scene_problems += _json_problems(scene / bop.SCENE_RECORD, root)
     data = {}
     for name in bop.SCENE_JSON:
         p = scene / name

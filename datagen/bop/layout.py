@@ -15,10 +15,10 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from .format import SCENE_JSON
+from .format import SCENE_JSON, SCENE_RECORD
 from .runlock import GenerationError
 
-__all__ = ["Folder", "SCENE", "SPLIT", "MODELS", "IMAGE_FOLDERS", "remove_datagen_entries", "has_datagen_files",
+__all__ = ["Folder", "SCENE", "SPLIT", "MODELS", "COLLISION", "IMAGE_FOLDERS", "remove_datagen_entries", "has_datagen_files",
            "remove_temporary_files", "linked_folders", "linked_folder_error", "refuse_linked_folder"]
 
 _ID = r"\d{6}"
@@ -65,10 +65,15 @@ SCENE = Folder.of({
     "mask": Folder.of({rf"{_ID}_{_ID}\.png": None}),
     "mask_visib": Folder.of({rf"{_ID}_{_ID}\.png": None}),
     **{re.escape(name): None for name in SCENE_JSON},
+    re.escape(SCENE_RECORD): None,
     rf"\.done_{_ID}\.json": None,
 })
 SPLIT = Folder.of({_ID: SCENE, rf"\.{_ID}\.tmp": SCENE})          # finished and temporary scenes
-MODELS = Folder.of({rf"obj_{_ID}\.ply": None, r"models_info\.json": None})
+#: convex decompositions of the physics scenes' meshes (datagen.scene.physics.convex_decomposition):
+#: NAME_<12 hex digits>.obj, and the files of a decomposition cut short (.NAME_<digest>.<pid>.{in.obj,out.obj,log})
+COLLISION = Folder.of({r"[A-Za-z0-9_\-]+_[0-9a-f]{12}\.obj": None,
+                       r"\.[A-Za-z0-9_\-]+_[0-9a-f]{12}\.\d+\.(in\.obj|out\.obj|log)": None})
+MODELS = Folder.of({rf"obj_{_ID}\.ply": None, r"models_info\.json": None, "collision": COLLISION})
 
 
 def _kind(entry: os.DirEntry) -> str:

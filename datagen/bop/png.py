@@ -83,7 +83,7 @@ def encode_png(img: np.ndarray) -> bytes:
         raw[0, 1:] = band[0]                                    # the row above the band is zero
         np.subtract(band[1:], band[:-1], out=raw[1:, 1:])
         segments.append(_deflate_segment(raw))
-        adler = zlib.adler32(raw, adler)
+        adler = zlib.adler32(raw.data, adler)
     segments += _zero_rows(row_bytes, H - r1)
     adler = _adler_zeros(adler, (H - r1) * row_bytes)
     idat = b"".join([_ZLIB_HEADER, *segments, _FINAL_BLOCK, struct.pack(">I", adler)])

@@ -92,7 +92,8 @@ def write_frame(scene: Path, im_id: int, frame: Frame, jpeg_quality: int = 95) -
         infos.append(gt_info_entry(inst, frame.depth))
         kpts.append({"obj_id": int(inst.obj_id),
                      "kpts_2d": [[float(x), float(y)] for x, y in np.asarray(inst.kpts_2d, np.float64)]})
-    return {"gt": gts, "camera": bop.camera_entry(frame.K, depth_scale), "info": infos, "kpts": kpts}
+    return {"gt": gts, "camera": bop.camera_entry(frame.K, depth_scale, frame.R_w2c, frame.t_w2c), "info": infos,
+            "kpts": kpts}
 
 
 def make_scene_dirs(scene: Path, depth: bool = True) -> None:

@@ -25,7 +25,8 @@ from ..errors import DatagenError
 __all__ = [
     "ConfigError", "from_dict", "to_dict", "load_pipeline", "override", "PipelineConfig", "ObjectConfig",
     "CameraConfig", "KeypointConfig", "RenderConfig", "LightingConfig", "MaterialConfig", "PoseConfig",
-    "BackgroundConfig", "SplitConfig", "FuseConfig", "GenerateConfig", "LINEMOD_K",
+    "BackgroundConfig", "SplitConfig", "TestSplitConfig", "FuseConfig", "GenerateConfig", "PhysicsConfig",
+    "BinConfig", "DistractorConfig", "ViewConfig", "RestConfig", "LINEMOD_K",
 ]
 
 LINEMOD_K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]
@@ -159,6 +160,77 @@ class SplitConfig:
 
 
 @dataclass
+class TestSplitConfig(SplitConfig):
+    """The ``test`` and ``val`` sections: ``count`` images, made by ``kind``: ``sampled`` (every object at an
+    independently sampled pose, rendered together) or ``physics`` (physics scenes, with the ``train_physics``
+    settings for the scenes' structure and their own seeds and backgrounds)."""
+    kind: Literal["sampled", "physics"] = "sampled"
+
+
+@dataclass
+class BinConfig:
+    """A bin of four walls around the drop: inner ``size_mm`` [x, y] and wall ``height_mm``, centred on the
+    world origin."""
+    enable: bool = False
+    size_mm: list = field(default_factory=lambda: [400.0, 400.0])
+    height_mm: float = 100.0
+
+
+@dataclass
+class DistractorConfig:
+    """Bodies of a physics scene that are not trained on (no ground-truth rows): ``count`` [min, max] per scene,
+    from ``source`` (``procedural``: boxes, cylinders, capsules and spheres of ``size_mm`` [min, max] across; or a
+    folder of .ply / .obj meshes in mm, used at their own size)."""
+    count: list = field(default_factory=lambda: [2, 5])
+    source: str = "procedural"
+    size_mm: list = field(default_factory=lambda: [30.0, 100.0])
+
+
+@dataclass
+class ViewConfig:
+    """The cameras of a physics scene, on a hemisphere band around the objects' centroid: ``distance_mm`` and
+    ``elevation_deg`` (above the plane) [min, max], azimuth uniform, the look-at point moved by up to
+    ``lookat_jitter_mm`` (uniform in a ball)."""
+    distance_mm: list = field(default_factory=lambda: [650.0, 950.0])
+    elevation_deg: list = field(default_factory=lambda: [25.0, 80.0])
+    lookat_jitter_mm: float = 30.0
+
+
+@dataclass
+class RestConfig:
+    """When a drop is at rest: every body slower than ``linear_mm_s`` and ``angular_deg_s``, checked every
+    0.1 s of simulated time up to ``max_seconds``."""
+    linear_mm_s: float = 5.0
+    angular_deg_s: float = 5.0
+    max_seconds: float = 6.0
+
+
+@dataclass
+class PhysicsConfig:
+    """The ``train_physics`` section (docs/design.md, Physics scenes): ``count`` images in scenes of ``views``
+    images; each scene holds ``objects_per_scene`` objects (0: every object once; more: drawn with repeats),
+    dropped over a square of side ``area_mm`` (or into the bin) from ``drop_height_mm`` above the plane and
+    simulated until at rest (``placement: drop``), or placed ``on_surface`` (a stable resting pose, or
+    ``upright``) without simulation. A scene is accepted when every body is at rest, no two bodies (nor a body
+    and the plane or walls) overlap deeper than ``max_penetration_mm`` and a camera of the band sees every
+    object; otherwise it is simulated again from the next attempt's seed, at most ``max_attempts`` times. Each
+    view's camera is drawn again until it sees every object."""
+    count: int = 0
+    views: int = 25
+    objects_per_scene: int = 0
+    placement: Literal["drop", "on_surface"] = "drop"
+    upright: bool = False
+    area_mm: float = 250.0
+    drop_height_mm: float = 10.0
+    bin: BinConfig = field(default_factory=BinConfig)
+    distractors: DistractorConfig = field(default_factory=DistractorConfig)
+    camera: ViewConfig = field(default_factory=ViewConfig)
+    rest: RestConfig = field(default_factory=RestConfig)
+    max_penetration_mm: float = 2.0
+    max_attempts: int = 10
+
+
+@dataclass
 class FuseConfig:
     count: int = 0                     # images in which each object appears
     source: str = "train_render"       # train_render, or a path to a BOP split (scene folders)
@@ -204,8 +276,9 @@ class PipelineConfig:
     backgrounds: BackgroundConfig = field(default_factory=BackgroundConfig)
     train_render: SplitConfig = field(default_factory=lambda: SplitConfig(10000))
     train_fuse: FuseConfig = field(default_factory=lambda: FuseConfig(10000))
-    test: SplitConfig = field(default_factory=lambda: SplitConfig(200))
-    val: SplitConfig = field(default_factory=lambda: SplitConfig(200))   # made like test, with its own seeds
+    test: TestSplitConfig = field(default_factory=lambda: TestSplitConfig(200))
+    val: TestSplitConfig = field(default_factory=lambda: TestSplitConfig(200))   # made like test, own seeds
+    train_physics: PhysicsConfig = field(default_factory=PhysicsConfig)
     generate: GenerateConfig = field(default_factory=GenerateConfig)
     # innovcnn's sections, parsed there
     pvnet: dict = field(default_factory=dict)
@@ -222,7 +295,8 @@ _NOT_KEYS = {"base_dir"}
 # ----------------------------------------------------------------------------------------------- loading
 
 
-def _check(value: Any, tp: Any, key: str, where: str) -> Any:
+# split pending: physics split in flight
+def _check(value: Any, tp: Any, key: str, where: str) -> Any:  # noqa: C901
     origin = typing.get_origin(tp)
     if origin is Literal:                 # a choice: one of the listed values
         choices = typing.get_args(tp)

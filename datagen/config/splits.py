@@ -8,7 +8,11 @@ Seeds: image ``i`` of object ``o`` in split ``s`` draws all its randomness from
 are never renumbered (docs/design.md, Seeds and determinism).
 
 Scene numbering: scene folders have 6-digit names (BOP). A per-object split puts object ``o``'s image ``i`` in
-scene ``o * SCENES_PER_OBJECT + i // scene_size``, a multi-object split in scene ``i // scene_size``.
+scene ``o * SCENES_PER_OBJECT + i // scene_size``, a multi-object split in scene ``i // scene_size``. A physics
+split (``train_physics``, and ``test`` / ``val`` with ``kind: physics``) has scenes of ``train_physics.views``
+images, each one shard (:meth:`Split.scene_size`, :meth:`Split.shard_size`): image ``i`` is view ``i % views``
+of simulated scene ``i // views``, whose own randomness comes from ``default_rng([seed, 0, code, scene,
+attempt])`` (docs/design.md, Physics scenes).
 
 The frame makers are named, not imported: ``"module:function"`` strings that :meth:`Split.frame` imports when it
 is called. The config layer must not import the renderer or fusion, which are layers above it (the layering is
@@ -20,8 +24,8 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 
-__all__ = ["Split", "SPLITS", "PHASES", "RENDER", "FUSE", "TRAINING_SPLITS", "MAX_SCENE_ID", "SCENES_PER_OBJECT",
-           "scene_count"]
+__all__ = ["Split", "SPLITS", "PHASES", "RENDER", "FUSE", "PHYSICS", "TRAINING_SPLITS", "MAX_SCENE_ID",
+           "SCENES_PER_OBJECT", "scene_count"]
 
 #: scene folders have 6-digit names (BOP); per-object splits number object o's scenes o * 1000 + n
 MAX_SCENE_ID = 999_999
@@ -30,6 +34,9 @@ SCENES_PER_OBJECT = 1000
 #: the phases of a run, in order: the rendered splits first, then those cut out of a finished split
 RENDER, FUSE = "render", "fuse"
 PHASES = (RENDER, FUSE)
+
+#: the ``kind`` of a ``test`` / ``val`` section whose images are physics scenes
+PHYSICS = "physics"
 
 
 @dataclass(frozen=True)
@@ -42,8 +49,10 @@ class Split:
     object, scenes numbered per object. depth: its images have depth files. phase: :data:`RENDER` (rendered
     at sampled poses) or :data:`FUSE` (cut out of a finished split, so made second). train: a training split
     (``export-pvnet`` exports these by default). maker: its frame maker, ``"module:function"``, imported and
-    called by :meth:`frame`; maker_args: which of ``obj_id`` and ``root`` the maker takes (as keywords, after
-    ``ctx`` and ``rng``).
+    called by :meth:`frame`; maker_args: which of ``obj_id``, ``root`` and ``index`` (the image's index in the
+    split) the maker takes (as keywords, after ``ctx`` and ``rng``). kinds: the makers of the section's other
+    ``kind`` values, ``((kind, maker, maker_args), ...)``. physics: its images are physics scenes (one scene
+    of ``train_physics.views`` images per shard) whatever the kind; a kind :data:`PHYSICS` makes them so too.
     """
     name: str
     code: int
@@ -55,6 +64,8 @@ class Split:
     train: bool
     maker: str
     maker_args: tuple[str, ...] = ()
+    kinds: tuple = ()
+    physics: bool = False
 
     @property
     def count_key(self) -> str:
@@ -65,14 +76,40 @@ class Split:
         """Its image count in the pipeline ``cfg`` (per object for a per-object split)."""
         return getattr(cfg, self.name).count
 
-    def frame(self, ctx, rng, obj_id: int, root):
-        """One frame of this split: ``frame(ctx, rng, obj_id, root) -> Frame`` (``obj_id``: the image's object
-        for a per-object split, else 0; ``root``: the dataset being made), made by :attr:`maker`, imported here
-        when called (the renderer and fusion are above the config layer)."""
-        module, name = self.maker.split(":")
+    def kind(self, cfg) -> str | None:
+        """The section's ``kind`` (None for a section without one)."""
+        return getattr(getattr(cfg, self.name), "kind", None)
+
+    def is_physics(self, cfg) -> bool:
+        """Are its images physics scenes in the pipeline ``cfg``?"""
+        return self.physics or self.kind(cfg) == PHYSICS
+
+    def scene_size(self, cfg) -> int:
+        """Images per scene folder: ``train_physics.views`` for physics scenes, else ``generate.scene_size``."""
+        return cfg.train_physics.views if self.is_physics(cfg) else cfg.generate.scene_size
+
+    def shard_size(self, cfg) -> int:
+        """Images per shard (the unit of work): a whole physics scene, else ``generate.shard_size``."""
+        return cfg.train_physics.views if self.is_physics(cfg) else cfg.generate.shard_size
+
+    def maker_of(self, cfg) -> tuple[str, tuple[str, ...]]:
+        """(maker, maker_args) for the section's kind in ``cfg``."""
+        kind = self.kind(cfg)
+        for k, maker, args in self.kinds:
+            if k == kind:
+                return maker, args
+        return self.maker, self.maker_args
+
+    def frame(self, ctx, rng, obj_id: int, root, index: int = 0):
+        """One frame of this split: ``frame(ctx, rng, obj_id, root, index) -> Frame`` (``obj_id``: the image's
+        object for a per-object split, else 0; ``root``: the dataset being made; ``index``: the image's index
+        in the split, of the object for a per-object split), made by the maker of the section's kind
+        (:meth:`maker_of`), imported here when called (the renderer and fusion are above the config layer)."""
+        maker, args = self.maker_of(ctx.cfg)
+        module, name = maker.split(":")
         make = getattr(importlib.import_module(module), name)
-        given = {"obj_id": obj_id, "root": root}
-        return make(ctx, rng, **{k: given[k] for k in self.maker_args})
+        given = {"obj_id": obj_id, "root": root, "index": index}
+        return make(ctx, rng, **{k: given[k] for k in args})
 
     def first_scene(self, obj_id: int) -> int:
         """The id of the first scene of object ``obj_id``'s images (per-object splits) or of the split."""
@@ -92,9 +129,14 @@ SPLITS: dict[str, Split] = {s.name: s for s in (
           depth=False, phase=FUSE, train=True, maker="datagen.fusion.compose:fused_frame",
           maker_args=("root",)),        # pasted, not rendered: no depth; cut out of root's rendered split (by default)
     Split("test", 3, "test", "test images", per_object=False, depth=True, phase=RENDER, train=False,
-          maker="datagen.render.scenes:test_frame"),
+          maker="datagen.render.scenes:test_frame",
+          kinds=((PHYSICS, "datagen.render.physics_scenes:test_physics_frame", ("root", "index")),)),
     Split("val", 4, "val", "val images (made like test, with their own seeds)", per_object=False, depth=True,
-          phase=RENDER, train=False, maker="datagen.render.scenes:val_frame"),
+          phase=RENDER, train=False, maker="datagen.render.scenes:val_frame",
+          kinds=((PHYSICS, "datagen.render.physics_scenes:val_physics_frame", ("root", "index")),)),
+    Split("train_physics", 5, "physics", "physics-scene images (train_physics.views to a scene)",
+          per_object=False, depth=True, phase=RENDER, train=True, physics=True,
+          maker="datagen.render.physics_scenes:physics_frame", maker_args=("root", "index")),
 )}
 
 #: the training splits, ``datagen export-pvnet``'s default

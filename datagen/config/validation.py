@@ -11,6 +11,7 @@ from .pipeline import (
     MAX_IMAGE_SIDE,
     ConfigError,
     FuseConfig,
+    PhysicsConfig,
     PipelineConfig,
     PoseConfig,
     RenderConfig,
@@ -19,7 +20,8 @@ from .pipeline import (
 )
 from .splits import MAX_SCENE_ID, SCENES_PER_OBJECT, SPLITS, scene_count
 
-__all__ = ["BLEND_MODES", "MAX_SHARDS", "check_fuse_config", "check_plan_size", "plan_size", "validate"]
+__all__ = ["BLEND_MODES", "MAX_SHARDS", "check_fuse_config", "check_physics_config", "check_plan_size", "plan_size",
+           "validate"]
 
 
 #: the blending modes of fused images (:mod:`datagen.fusion.blend`)
@@ -64,11 +66,53 @@ def check_fuse_config(cfg: FuseConfig, where: str = "<config>") -> None:
         raise ConfigError(f"{where}: 'train_fuse.source_objects' must be a list of object ids, got {cfg.source_objects!r}")
 
 
-def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
+def check_physics_config(p: PhysicsConfig, where: str = "<config>") -> None:
+    """Validate the ``train_physics`` section (also the scene structure of a ``test`` / ``val`` of kind physics);
+    raises :class:`ConfigError` naming the file and the key. That the bin holds the objects' bounding spheres
+    needs the meshes: :func:`datagen.run.generate.generate` checks it before anything is written."""
+    k = "train_physics."
+
+    def positive(key: str, v, allow_zero: bool = False) -> None:
+        if not _number(v) or v < 0 or (v == 0 and not allow_zero):
+            raise ConfigError(f"{where}: '{k}{key}' must be a number {'>=' if allow_zero else '>'} 0, got {v!r}")
+
+    for key, v, lo in (("count", p.count, 0), ("views", p.views, 1), ("objects_per_scene", p.objects_per_scene, 0),
+                       ("max_attempts", p.max_attempts, 1)):
+        if v < lo:
+            raise ConfigError(f"{where}: '{k}{key}' must be an integer >= {lo}, got {v}")
+    if p.upright and p.placement != "on_surface":
+        raise ConfigError(f"{where}: '{k}upright' applies to 'placement: on_surface' only (placement is "
+                          f"{p.placement!r})")
+    positive("area_mm", p.area_mm)
+    positive("drop_height_mm", p.drop_height_mm, allow_zero=True)
+    positive("max_penetration_mm", p.max_penetration_mm)
+    positive("rest.linear_mm_s", p.rest.linear_mm_s)
+    positive("rest.angular_deg_s", p.rest.angular_deg_s)
+    positive("rest.max_seconds", p.rest.max_seconds)
+    size = p.bin.size_mm
+    if not (isinstance(size, list) and len(size) == 2 and all(_number(v) and v > 0 for v in size)):
+        raise ConfigError(f"{where}: '{k}bin.size_mm' must be [x, y] with x, y > 0 (mm, inside the walls), "
+                          f"got {size!r}")
+    positive("bin.height_mm", p.bin.height_mm)
+    d = p.distractors
+    check_range(d.count, k + "distractors.count", 0, integer=True, where=where)
+    check_range(d.size_mm, k + "distractors.size_mm", 0.0, strict_lo=True, where=where)
+    if not isinstance(d.source, str) or not d.source.strip():
+        raise ConfigError(f"{where}: '{k}distractors.source' must be 'procedural' or a folder of .ply / .obj meshes, "
+                          f"got {d.source!r}")
+    c = p.camera
+    check_range(c.distance_mm, k + "camera.distance_mm", 0.0, strict_lo=True, where=where)
+    check_range(c.elevation_deg, k + "camera.elevation_deg", 0.0, 90.0, strict_lo=True, where=where)
+    positive("camera.lookat_jitter_mm", c.lookat_jitter_mm, allow_zero=True)
+
+
+# split pending: physics split in flight
+def validate(cfg: PipelineConfig, where: str = "<config>") -> None:  # noqa: C901
     """Value checks beyond types: counts, ranges, enumerations."""
     if not cfg.objects:
         raise ConfigError(f"{where}: 'objects' must list at least one object")
     check_fuse_config(cfg.train_fuse, where)
+    check_physics_config(cfg.train_physics, where)
     ids = [o.id for o in cfg.objects]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"{where}: duplicate object id in 'objects': {ids}")
@@ -161,12 +205,13 @@ def _check_scene_numbering(cfg: PipelineConfig, where: str) -> None:
     g = cfg.generate
     for split in SPLITS.values():
         count = split.count(cfg)
-        n = scene_count(count, g.scene_size)
+        size = split.scene_size(cfg)
+        n = scene_count(count, size)
         if not split.per_object:
             if n - 1 > MAX_SCENE_ID:
-                raise ConfigError(f"{where}: '{split.count_key}' {count} in scenes of "
-                                  f"'generate.scene_size' {g.scene_size} gives {n} scenes, more than 6-digit scene "
-                                  f"ids allow; raise generate.scene_size")
+                key = "train_physics.views" if split.is_physics(cfg) else "generate.scene_size"
+                raise ConfigError(f"{where}: '{split.count_key}' {count} in scenes of '{key}' {size} gives {n} "
+                                  f"scenes, more than 6-digit scene ids allow; raise {key}")
             continue
         if count == 0:
             continue
@@ -187,10 +232,9 @@ def _check_scene_numbering(cfg: PipelineConfig, where: str) -> None:
 
 def plan_size(cfg: PipelineConfig) -> dict[str, int]:
     """{count key: shards it gives} of a run of ``cfg`` (a per-object split once per object), without planning it:
-    scenes hold whole shards (``scene_size`` is a multiple of ``shard_size``), so a split of n images has
-    ceil(n / shard_size) shards."""
-    size = cfg.generate.shard_size
-    return {s.count_key: -(-s.count(cfg) // size) * (len(cfg.objects) if s.per_object else 1)
+    scenes hold whole shards (``scene_size`` is a multiple of ``shard_size``; a physics scene is one shard), so a
+    split of n images has ceil(n / shard_size) shards."""
+    return {s.count_key: -(-s.count(cfg) // s.shard_size(cfg)) * (len(cfg.objects) if s.per_object else 1)
             for s in SPLITS.values()}
 
 
@@ -205,7 +249,9 @@ def check_plan_size(cfg: PipelineConfig, where: str = "<config>") -> None:
     split = SPLITS[key.removesuffix(".count")]
     count = split.count(cfg)
     per_object = f" x {len(cfg.objects)} objects" if split.per_object and len(cfg.objects) > 1 else ""
-    raise ConfigError(f"{where}: '{key}' {count}{per_object} gives {shards[key]} shards of 'generate.shard_size' "
-                      f"{cfg.generate.shard_size} ({total} shards in all), but a run plans at most {MAX_SHARDS} "
-                      f"shards (the plan is held in memory); lower the count, or raise generate.shard_size "
-                      f"(and generate.scene_size, a multiple of it)")
+    raise_ = ("train_physics.views" if split.is_physics(cfg)
+              else "generate.shard_size (and generate.scene_size, a multiple of it)")
+    size_key = "train_physics.views" if split.is_physics(cfg) else "generate.shard_size"
+    raise ConfigError(f"{where}: '{key}' {count}{per_object} gives {shards[key]} shards of '{size_key}' "
+                      f"{split.shard_size(cfg)} ({total} shards in all), but a run plans at most {MAX_SHARDS} "
+                      f"shards (the plan is held in memory); lower the count, or raise {raise_}")

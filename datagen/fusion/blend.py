@@ -40,7 +40,7 @@ def _photometric(rgb: np.ndarray, mask: np.ndarray, rng: np.random.Generator, fc
         h, w = out.shape[:2]
         noise = np.empty((h, w * 3), np.float32)
         cv2.setRNGSeed(seed)
-        cv2.randn(noise, 0.0, float(sigma))
+        cv2.randn(noise, 0.0, float(sigma))  # type: ignore[call-overload]  # stub: mean/stddev take a Scalar
         out = cv2.add(out.reshape(h, w * 3), noise, dtype=cv2.CV_8U).reshape(h, w, 3)
     return out
 
@@ -178,7 +178,7 @@ def paste(out: np.ndarray, p: Placement, cut: Cutout, mode: str, rng: np.random.
         x0, y0 = max(p.x0 - r, 0), max(p.y0 - r, 0)
         x1, y1 = min(p.x0 + w + r, W), min(p.y0 + h + r, H)
         pad = ((p.y0 - y0, y1 - p.y0 - h), (p.x0 - x0, x1 - p.x0 - w))
-        a = np.pad(mf, pad)
+        a: np.ndarray = np.pad(mf, pad)
         pre = np.pad(fg.astype(np.float32) * mf[..., None], pad + ((0, 0),))
         pre = cv2.filter2D(pre, -1, ker, borderType=cv2.BORDER_CONSTANT)
         a = cv2.filter2D(a, -1, ker, borderType=cv2.BORDER_CONSTANT)

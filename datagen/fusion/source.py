@@ -239,7 +239,9 @@ def source_split_dir(ctx, root: str | Path | None = None) -> Path:
     fc = ctx.cfg.train_fuse
     if fc.reads_dataset:
         return Path(root if root is not None else ctx.cfg.output) / fc.source
-    return resolve_path(ctx.cfg, fc.source)
+    path = resolve_path(ctx.cfg, fc.source)
+    assert path is not None            # source is a str; resolve_path returns None only for None
+    return path
 
 
 def get_pool(ctx, root: str | Path | None = None) -> SourcePool:

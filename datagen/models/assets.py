@@ -237,7 +237,7 @@ def _tuber():
     return _radial(50, 80, radius)
 
 
-DEMO_OBJECTS: tuple = (
+DEMO_OBJECTS: tuple[DemoObject, ...] = (
     DemoObject(1, "gourd", 160.0, "egg-shaped body, fat at one end, with three knobs and a broad spout",
                _gourd, 11, (0.02, 0.12, 0.58)),
     DemoObject(2, "horn", 190.0, "tapering tube curled along one turn of a helix, twisted oval section",

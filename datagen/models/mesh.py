@@ -258,12 +258,7 @@ def _read_obj(path: Path, data: bytes, texture_given: bool):
 
     The seam-split copy (for rendering) is parsed only when there will be a texture to render with."""
     from trimesh.exchange.obj import load_obj
-    if b"\x00" in data:
-        raise MeshError(f"{path}: not a text OBJ file (binary data)")
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError:
-        text = data.decode("latin-1")  # OBJ is ASCII; non-UTF-8 bytes only appear in comments and names
+    text = _obj_text(path, data)
     resolver = trimesh.resolvers.FilePathResolver(str(path))
     kw = load_obj(io.StringIO(text), resolver=resolver, maintain_order=True)
     geoms = list(kw.get("geometry", {}).values())
@@ -281,6 +276,27 @@ def _read_obj(path: Path, data: bytes, texture_given: bool):
     vis = longest.get("visual")
     if vis is not None and getattr(vis, "uv", None) is not None and len(vis.uv) == len(verts):
         uv = np.asarray(vis.uv, dtype=np.float64)[:, :2].copy()
+    tex = _obj_texture(path, geoms)
+    if not texture_given:
+        tex = _check_obj_materials(path, text, uv is not None, tex)
+    split = None
+    if uv is not None and (tex is not None or texture_given):
+        split = _obj_seam_split(text, resolver)
+    return verts, faces, colors, uv, tex, split
+
+
+def _obj_text(path: Path, data: bytes) -> str:
+    """An OBJ file's bytes as text (UTF-8, else Latin-1); refuse binary data."""
+    if b"\x00" in data:
+        raise MeshError(f"{path}: not a text OBJ file (binary data)")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        return data.decode("latin-1")  # OBJ is ASCII; non-UTF-8 bytes only appear in comments and names
+
+
+def _obj_texture(path: Path, geoms: list) -> np.ndarray | None:
+    """The one texture image (H, W, 3) uint8 trimesh read for the chunks ``geoms``, or None; refuse several."""
     images = []
     for g in geoms:
         mat = getattr(g.get("visual"), "material", None)
@@ -289,36 +305,44 @@ def _read_obj(path: Path, data: bytes, texture_given: bool):
             images.append(_image_to_rgb(img))
     if len(images) > 1 and any(not np.array_equal(images[0], im) for im in images[1:]):
         raise MeshError(f"{path}: uses several texture images; one texture per mesh is supported")
-    tex = images[0] if images else None
-    if not texture_given:
-        # trimesh drops a material file or texture it cannot find or read without a word: check them, as a
-        # missing `texture:` is checked, and read a texture trimesh did not (e.g. one in a sibling folder)
-        mtl, textures = _obj_materials(path, text)
-        if mtl is not None and not mtl.is_file():
-            if uv is not None:
-                raise MeshError(f"{mtl}: material file not found (mtllib of mesh {path}, which has texture "
-                                f"coordinates); restore it, or name the texture with 'texture:'")
-            log.warning("%s: material file %s (mtllib) not found; the mesh renders without it", path, mtl)
-        for line_no, tex_path in textures:
-            if not tex_path.is_file():
-                raise MeshError(f"{tex_path}: texture file not found (map_Kd at line {line_no} of {mtl}, for "
-                                f"mesh {path})")
-        if tex is None and textures:
-            tex = _read_texture(textures[0][1], path)
+    return images[0] if images else None
 
-    split = None
-    if uv is not None and (tex is not None or texture_given):
-        # the render mesh: vertices split at UV seams so that each corner has its exact UV
-        kw2 = load_obj(io.StringIO(text), resolver=resolver, maintain_order=False, skip_materials=True)
-        g2 = list(kw2["geometry"].values())
-        offs = np.cumsum([0] + [len(g["vertices"]) for g in g2])[:-1]
-        s_verts = np.concatenate([np.asarray(g["vertices"], dtype=np.float64) for g in g2])
-        s_faces = np.concatenate([np.asarray(g["faces"], dtype=np.int64).reshape(-1, 3) + o
-                                  for g, o in zip(g2, offs)])
-        uvs = [getattr(g.get("visual"), "uv", None) for g in g2]
-        if all(u is not None and len(u) == len(g["vertices"]) for u, g in zip(uvs, g2)):
-            split = (s_verts, s_faces, np.concatenate([np.asarray(u, dtype=np.float64)[:, :2] for u in uvs]))
-    return verts, faces, colors, uv, tex, split
+
+def _check_obj_materials(path: Path, text: str, has_uv: bool, tex: np.ndarray | None) -> np.ndarray | None:
+    """The texture of an OBJ given no ``texture:``: ``tex`` (what trimesh read), else the first ``map_Kd``
+    image.
+
+    trimesh drops a material file or texture it cannot find or read without a word: check them, as a missing
+    `texture:` is checked, and read a texture trimesh did not (e.g. one in a sibling folder)."""
+    mtl, textures = _obj_materials(path, text)
+    if mtl is not None and not mtl.is_file():
+        if has_uv:
+            raise MeshError(f"{mtl}: material file not found (mtllib of mesh {path}, which has texture "
+                            f"coordinates); restore it, or name the texture with 'texture:'")
+        log.warning("%s: material file %s (mtllib) not found; the mesh renders without it", path, mtl)
+    for line_no, tex_path in textures:
+        if not tex_path.is_file():
+            raise MeshError(f"{tex_path}: texture file not found (map_Kd at line {line_no} of {mtl}, for "
+                            f"mesh {path})")
+    if tex is None and textures:
+        tex = _read_texture(textures[0][1], path)
+    return tex
+
+
+def _obj_seam_split(text: str, resolver):
+    """The render mesh of an OBJ: vertices split at UV seams so that each corner has its exact UV, as
+    (vertices, faces, uv); None where a chunk lacks UVs."""
+    from trimesh.exchange.obj import load_obj
+    kw2 = load_obj(io.StringIO(text), resolver=resolver, maintain_order=False, skip_materials=True)
+    g2 = list(kw2["geometry"].values())
+    offs = np.cumsum([0] + [len(g["vertices"]) for g in g2])[:-1]
+    s_verts = np.concatenate([np.asarray(g["vertices"], dtype=np.float64) for g in g2])
+    s_faces = np.concatenate([np.asarray(g["faces"], dtype=np.int64).reshape(-1, 3) + o
+                              for g, o in zip(g2, offs)])
+    uvs = [getattr(g.get("visual"), "uv", None) for g in g2]
+    if all(u is not None and len(u) == len(g["vertices"]) for u, g in zip(uvs, g2)):
+        return s_verts, s_faces, np.concatenate([np.asarray(u, dtype=np.float64)[:, :2] for u in uvs])
+    return None
 
 
 def _strip_comment(line: str) -> str:
@@ -389,9 +413,9 @@ def _read_ply(path: Path, data: bytes):
     faces = np.asarray(m.faces, dtype=np.int64).reshape(-1, 3)
     colors, uv, tex = None, None, None
     vis = m.visual
-    if vis.kind == "vertex":
+    if isinstance(vis, trimesh.visual.ColorVisuals) and vis.kind == "vertex":
         colors = _normalise_colors(vis.vertex_colors)
-    elif vis.kind == "texture":
+    elif isinstance(vis, trimesh.visual.TextureVisuals) and vis.kind == "texture":
         if vis.uv is not None and len(vis.uv) == len(verts):
             uv = np.asarray(vis.uv, dtype=np.float64)[:, :2].copy()
         img = getattr(vis.material, "image", None)

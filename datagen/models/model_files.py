@@ -37,7 +37,7 @@ def models_info_entry(mesh, symmetries_discrete: Sequence = (), symmetries_conti
     pts = _as_points(mesh)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     diam = mesh.diameter if isinstance(mesh, Mesh) else diameter(pts)
-    entry = {"diameter": float(diam)}
+    entry: dict[str, float | list[list[float]] | list[dict[str, list[float]]]] = {"diameter": float(diam)}
     for i, a in enumerate("xyz"):
         entry[f"min_{a}"] = float(lo[i])
     for i, a in enumerate("xyz"):

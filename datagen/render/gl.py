@@ -111,7 +111,7 @@ def _import_pyrender(name: str):
                             f"{backend.install}")
     os.environ["PYOPENGL_PLATFORM"] = name
     if not hasattr(np, "infty"):  # pyrender 0.1.45 uses np.infty, removed in numpy 2
-        np.infty = np.inf
+        np.infty = np.inf  # type: ignore[attr-defined]  # a shim: numpy 2 (and its stubs) dropped np.infty
     try:
         import pyrender
     except Exception as exc:  # noqa: BLE001 - any import failure means the platform cannot start

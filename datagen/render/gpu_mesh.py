@@ -1,5 +1,7 @@
-"""A trimesh mesh as the arrays the renderer uploads: float32 positions, normals welded across UV seams,
-uint32 indices, and its colour as a texture, linear vertex colours or a base colour (sRGB decoded to linear).
+"""A trimesh mesh as the arrays the renderer uploads: float32 positions, normals welded across UV seams (unless
+the mesh's ``metadata["weld_normals"]`` is False: a mesh split at its hard edges, such as a box, keeps them),
+uint32 indices, and its colour as a texture, linear vertex colours or a base colour (sRGB decoded to linear);
+``metadata["flat_shading"]`` marks a mesh drawn unlit (:func:`datagen.render.renderer.flat_primitives`).
 """
 
 from __future__ import annotations
@@ -31,6 +33,17 @@ class ObjectData:
     texture: object                       # pyrender Texture or None
     base_color: np.ndarray                # (3,) linear RGB
     slots: list = field(default_factory=list)   # of (Mesh, Node, MetallicRoughnessMaterial)
+    flat: bool = False                    # drawn unlit (mesh.metadata["flat_shading"])
+
+
+def _sampler(pyrender, mesh):
+    """pyrender's default texture sampler (trilinear), or with ``metadata["texture_filter"] ==
+    "mipmap_nearest"`` bilinear in the nearest mipmap level (a quarter cheaper on a CPU for a texture that fills
+    the image, such as a ground plane; still free of aliasing far away)."""
+    if getattr(mesh, "metadata", {}).get("texture_filter") != "mipmap_nearest":
+        return None
+    from pyrender.constants import GLTF
+    return pyrender.Sampler(magFilter=GLTF.LINEAR, minFilter=GLTF.LINEAR_MIPMAP_NEAREST)
 
 
 def object_data(pyrender, obj_id: int, mesh) -> ObjectData:
@@ -56,7 +69,8 @@ def object_data(pyrender, obj_id: int, mesh) -> ObjectData:
             img = np.asarray(image.convert("RGB") if hasattr(image, "convert") else image)
             if img.ndim == 2:
                 img = np.repeat(img[:, :, None], 3, axis=2)
-            texture = pyrender.Texture(source=np.ascontiguousarray(img[:, :, :3]), source_channels="RGB")
+            texture = pyrender.Texture(source=np.ascontiguousarray(img[:, :, :3]), source_channels="RGB",
+                                       sampler=_sampler(pyrender, mesh))
             texcoord = np.asarray(visual.uv, dtype=np.float32)
             base_color = np.ones(3)
     if texture is None:
@@ -75,7 +89,8 @@ def object_data(pyrender, obj_id: int, mesh) -> ObjectData:
                 main = np.asarray(visual.face_colors).mean(axis=0)
             if main is not None:
                 base_color = _srgb_to_linear(colors_to_unit(np.asarray(main)[:3]))
+    weld = bool(getattr(mesh, "metadata", {}).get("weld_normals", True))   # False: hard edges where split
     return ObjectData(
         positions=vertices.astype(np.float32),
-        normals=vertex_normals(vertices, faces, weld=True, default=(0.0, 0.0, 1.0)), indices=faces.astype(np.uint32), texcoord=texcoord, color=color, texture=texture,
-        base_color=base_color)
+        normals=vertex_normals(vertices, faces, weld=weld, default=(0.0, 0.0, 1.0)), indices=faces.astype(np.uint32), texcoord=texcoord, color=color, texture=texture,
+        base_color=base_color, flat=bool(getattr(mesh, "metadata", {}).get("flat_shading", False)))

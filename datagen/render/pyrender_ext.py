@@ -34,7 +34,7 @@ def _check_version(pyrender) -> None:
                             f"{', '.join(PATCHED_PYRENDER)}'s private API (pip install pyrender==0.1.45)")
 
 
-_CLASSES = {}
+_CLASSES: dict[str, type] = {}   # camera, renderer, scene
 
 
 def gl_classes():
@@ -45,7 +45,13 @@ def gl_classes():
     import pyrender
     from OpenGL import GL
     _check_version(pyrender)
+    scene, camera, renderer = _scene_class(pyrender), _camera_class(pyrender), _renderer_class(pyrender, GL)
+    _CLASSES["camera"], _CLASSES["renderer"], _CLASSES["scene"] = camera, renderer, scene
+    return camera, renderer, scene
 
+
+def _scene_class(pyrender):
+    """The scene class (nodes in a fixed order) over this process's pyrender."""
     class FixedOrderScene(pyrender.Scene):
         """pyrender's Scene with its lights and meshes handed to the renderer in the order they were added.
 
@@ -84,6 +90,11 @@ def gl_classes():
         def mesh_nodes(self):
             return self._ordered(self._mesh_nodes)
 
+    return FixedOrderScene
+
+
+def _camera_class(pyrender):
+    """The OpenCV camera class over this process's pyrender."""
     class OpenCVCamera(pyrender.camera.Camera):
         """Pinhole camera from an OpenCV ``K`` (3, 3) px, skew allowed, pixel centres at integers."""
 
@@ -106,6 +117,11 @@ def gl_classes():
             P[3, 2] = -1.0
             return P
 
+    return OpenCVCamera
+
+
+def _program_cache_class(pyrender):
+    """The shader cache class of :func:`_renderer_class`."""
     class ProgramCache(pyrender.shader_program.ShaderProgramCache):
         """pyrender's shader cache keyed by shader files and defines only. pyrender also keys by
         ``OpenGL.contextdata.getContext()``, which on OSMesa is a new ctypes pointer at every call (compared
@@ -122,6 +138,13 @@ def gl_classes():
                 program = self._program_cache[key] = pyrender.shader_program.ShaderProgram(
                     vertex_shader=paths[0], fragment_shader=paths[1], geometry_shader=paths[2], defines=defines)
             return program
+
+    return ProgramCache
+
+
+def _renderer_class(pyrender, GL):
+    """The renderer class (own framebuffers, shader cache) over this process's pyrender and OpenGL."""
+    ProgramCache = _program_cache_class(pyrender)
 
     class FBORenderer(pyrender.Renderer):
         """pyrender's renderer with its own offscreen framebuffers: single-sampled unless
@@ -145,24 +168,7 @@ def gl_classes():
                 self._delete_fbo(samples)
                 fbo = None
             if fbo is None:
-                cb, db = GL.glGenRenderbuffers(2)
-                for rb, fmt in ((cb, GL.GL_RGBA8), (db, GL.GL_DEPTH_COMPONENT24)):
-                    GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, rb)
-                    if samples:
-                        GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, samples, fmt, *dims)
-                    else:
-                        GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, fmt, *dims)
-                fb = GL.glGenFramebuffers(1)
-                GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fb)
-                GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0,
-                                             GL.GL_RENDERBUFFER, cb)
-                GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT,
-                                             GL.GL_RENDERBUFFER, db)
-                status = GL.glCheckFramebufferStatus(GL.GL_DRAW_FRAMEBUFFER)
-                if status != GL.GL_FRAMEBUFFER_COMPLETE:
-                    raise RendererError(f"offscreen framebuffer {dims[0]}x{dims[1]} with {samples} samples is "
-                                        f"incomplete (status 0x{int(status):x})")
-                fbo = self._fbos[samples] = (fb, cb, db, dims)
+                fbo = self._fbos[samples] = _new_fbo(GL, samples, dims)
             return fbo
 
         def _delete_fbo(self, samples):
@@ -203,8 +209,28 @@ def gl_classes():
             color = None if flags & pyrender.RenderFlags.DEPTH_ONLY else _read_color(GL, w, h)
             return color, depth
 
-    _CLASSES["camera"], _CLASSES["renderer"], _CLASSES["scene"] = OpenCVCamera, FBORenderer, FixedOrderScene
-    return OpenCVCamera, FBORenderer, FixedOrderScene
+    return FBORenderer
+
+
+def _new_fbo(GL, samples: int, dims: tuple) -> tuple:
+    """A framebuffer with an RGBA8 colour and a 24-bit depth renderbuffer of ``dims`` (w, h), multisampled
+    when ``samples``, bound as the draw target: (framebuffer, colour rb, depth rb, dims)."""
+    cb, db = GL.glGenRenderbuffers(2)
+    for rb, fmt in ((cb, GL.GL_RGBA8), (db, GL.GL_DEPTH_COMPONENT24)):
+        GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, rb)
+        if samples:
+            GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, samples, fmt, *dims)
+        else:
+            GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, fmt, *dims)
+    fb = GL.glGenFramebuffers(1)
+    GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fb)
+    GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0, GL.GL_RENDERBUFFER, cb)
+    GL.glFramebufferRenderbuffer(GL.GL_DRAW_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT, GL.GL_RENDERBUFFER, db)
+    status = GL.glCheckFramebufferStatus(GL.GL_DRAW_FRAMEBUFFER)
+    if status != GL.GL_FRAMEBUFFER_COMPLETE:
+        raise RendererError(f"offscreen framebuffer {dims[0]}x{dims[1]} with {samples} samples is "
+                            f"incomplete (status 0x{int(status):x})")
+    return fb, cb, db, dims
 
 
 def _read_color(GL, w, h) -> np.ndarray:

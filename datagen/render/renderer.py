@@ -67,6 +67,28 @@ def _linear_depth(d_buffer: np.ndarray, znear: float, zfar: float) -> np.ndarray
 # ----------------------------------------------------------------------------------------------- renderer
 
 
+_FLAT: dict = {}
+
+
+def flat_primitives(gl_cls: type, pr) -> type:
+    """``gl_cls`` (pyrender's offscreen renderer, :mod:`datagen.render.pyrender_ext`) drawing a primitive whose
+    material has ``datagen_flat`` set with pyrender's unlit shader (texture or colour times the base colour
+    factor) in colour passes; every other primitive as before. pyrender picks shaders per primitive from
+    the pass's flags: this adds FLAT to them for such a primitive (its light uniforms, bound anyway, are
+    ignored by the unlit program)."""
+    if gl_cls not in _FLAT:
+        skip = pr.RenderFlags.DEPTH_ONLY | pr.RenderFlags.SEG
+
+        class FlatPrimitives(gl_cls):
+            def _get_primitive_program(self, primitive, flags, program_flags):
+                if getattr(primitive.material, "datagen_flat", False) and not flags & skip:
+                    flags = flags | pr.RenderFlags.FLAT
+                return super()._get_primitive_program(primitive, flags, program_flags)
+
+        _FLAT[gl_cls] = FlatPrimitives
+    return _FLAT[gl_cls]
+
+
 @dataclass
 class RenderOutput:
     """One rendered frame.
@@ -108,7 +130,8 @@ class Renderer:
         self.znear, self.zfar = float(znear), float(zfar)
         self._ctx = _context(self.platform)
         self._pr = self._ctx.pyrender
-        camera_cls, self._gl_cls, scene_cls = gl_classes()
+        camera_cls, gl_cls, scene_cls = gl_classes()
+        self._gl_cls = flat_primitives(gl_cls, self._pr)
         self._camera = camera_cls(np.eye(3), self.znear, self.zfar)
         self._scene = scene_cls(bg_color=np.zeros(4), ambient_light=np.zeros(3))
         self._scene.add(self._camera, pose=_CV_TO_GL)
@@ -177,6 +200,7 @@ class Renderer:
                 baseColorFactor=np.r_[data.base_color, 1.0], baseColorTexture=data.texture,
                 metallicFactor=DEFAULT_MATERIAL["metallic"], roughnessFactor=DEFAULT_MATERIAL["roughness"],
                 alphaMode="OPAQUE", doubleSided=False)
+            material.datagen_flat = data.flat                  # drawn unlit (flat_primitives)
             prim = pr.Primitive(positions=data.positions, normals=data.normals, texcoord_0=data.texcoord,
                                 color_0=data.color, indices=data.indices, material=material)
             mesh = pr.Mesh([prim])
@@ -251,7 +275,7 @@ class Renderer:
     # -- rendering --
 
     def render(self, instances: Sequence, K, lighting: Lighting | None = None, materials=None,
-               need_color: bool = True) -> RenderOutput:
+               need_color: bool = True, masked: int | None = None) -> RenderOutput:
         """Render object instances.
 
         instances: list of ``(obj_id, R_m2c (3, 3), t_m2c (3,) mm)``; an object may appear several times.
@@ -260,11 +284,18 @@ class Renderer:
         materials: None (``DEFAULT_MATERIAL``), one dict for all instances, or a list with a dict (or None)
             per instance, as from :func:`sample_material`.
         need_color: False skips shading and returns ``color=None`` (cheaper).
+        masked: only the first ``masked`` instances get masks (None: all); the others (a physics scene's
+            ground plane, walls and distractors) are drawn, occlude and have depth, but get none and own no
+            pixel: ``masks`` and ``masks_visib`` are then (masked, H, W), and a pixel where such an instance
+            is nearest is in no visible mask.
+
+        An object added with ``mesh.metadata["flat_shading"]`` is drawn unlit: its texture or colour times its
+        material's ``color_gain`` (a large textured ground plane costs a sixth of a lit one so on a CPU).
 
         One instance: a single pass; full and visible masks are both ``depth > 0``. Several: also one
-        depth-only pass per instance alone for its full mask; a scene pixel is visible for the instance whose
-        lone depth equals the scene depth there (within 4 steps of the 24-bit depth buffer), the nearest
-        one on ties.
+        depth-only pass per masked instance alone for its full mask; a scene pixel is visible for the masked
+        instance whose lone depth equals the scene depth there (within 4 steps of the 24-bit depth buffer),
+        the nearest one on ties.
         """
         if self._gl is None:
             raise RendererError("render() on a closed Renderer; create a new one or use get_renderer()")
@@ -274,6 +305,9 @@ class Renderer:
         mats = self._check_materials(materials, len(insts))
         H, W = self.height, self.width
         n = len(insts)
+        n_masked = n if masked is None else int(masked)
+        if not 0 <= n_masked <= n:
+            raise RendererError(f"masked must be in [0, {n}] (the instances), got {masked!r}")
         if n == 0:
             color = np.zeros((H, W, 3), np.uint8) if need_color else None
             empty = np.zeros((0, H, W), bool)
@@ -312,25 +346,32 @@ class Renderer:
             _, d_buf = self._draw(depth_only=True)
         depth = _linear_depth(d_buf, self.znear, self.zfar)
 
-        if n == 1:
+        if n == 1 and n_masked == 1:
             mask = (depth > 0)[None]
             return RenderOutput(color, depth, mask, mask.copy())
+        masks, masks_visib = self._masks(nodes[:n_masked], d_buf)
+        return RenderOutput(color, depth, masks, masks_visib)
 
-        # full masks from lone depth-only passes; a drawn pixel is visible for the instance whose lone
-        # depth-buffer value equals the scene's (within a few steps; the nearest on ties): exact and disjoint
+    def _masks(self, nodes: list, d_buf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Full and visible masks (n, H, W) bool of ``nodes`` in the drawn scene whose depth buffer is
+        ``d_buf`` (H, W): full masks from lone depth-only passes; a drawn pixel is visible for the node whose
+        lone depth-buffer value equals the scene's (within a few steps; the nearest on ties): exact and
+        disjoint."""
+        n, (H, W) = len(nodes), d_buf.shape
         lone = np.empty((n, H * W), np.uint32)
         for i, node in enumerate(nodes):
             self._show({node})
             lone[i] = self._draw(depth_only=True)[1].reshape(-1)
         masks = lone < _DEPTH_MAX
-        drawn = np.flatnonzero(d_buf.reshape(-1) < _DEPTH_MAX)
-        diff = np.abs(lone[:, drawn].astype(np.int64) - d_buf.reshape(-1)[drawn].astype(np.int64))
-        diff[~masks[:, drawn]] = _DEPTH_MAX + 1
-        owner = np.argmin(diff, axis=0)
-        ok = diff[owner, np.arange(len(drawn))] <= _VISIBLE_TOLERANCE_STEPS
+        drawn = np.flatnonzero((d_buf.reshape(-1) < _DEPTH_MAX) & masks.any(axis=0))   # only those can be visible
         masks_visib = np.zeros((n, H * W), bool)
-        masks_visib[owner[ok], drawn[ok]] = True
-        return RenderOutput(color, depth, masks.reshape(n, H, W), masks_visib.reshape(n, H, W))
+        if n:
+            diff = np.abs(lone[:, drawn].astype(np.int64) - d_buf.reshape(-1)[drawn].astype(np.int64))
+            diff[~masks[:, drawn]] = _DEPTH_MAX + 1
+            owner = np.argmin(diff, axis=0)
+            ok = diff[owner, np.arange(len(drawn))] <= _VISIBLE_TOLERANCE_STEPS
+            masks_visib[owner[ok], drawn[ok]] = True
+        return masks.reshape(n, H, W), masks_visib.reshape(n, H, W)
 
     def _check_instances(self, instances) -> list:
         out = []

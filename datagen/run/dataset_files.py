@@ -139,12 +139,34 @@ def _make_folder(out: Path) -> None:
                               ) from None
 
 
+#: keys of a split's section added after datagen first wrote that section: a dataset.yaml without one (an older
+#: datagen's) was made as the key's default makes it
+ADDED_KEYS = ("test.kind", "val.kind")
+
+
+def _fill_added_keys(old_cfg: dict, new: dict) -> None:
+    """Give ``old_cfg`` (a dataset.yaml's config) each of :data:`ADDED_KEYS` it lacks, at its default, where the
+    new config has the default too (so that only a setting that changes the content is a difference)."""
+    defaults = to_dict(PipelineConfig(objects=[]))
+    for key in ADDED_KEYS:
+        section, name = key.split(".")
+        default = defaults[section][name]
+        if new.get(section, {}).get(name) != default:
+            continue
+        old_section = old_cfg.get(section)
+        if old_section is None:
+            old_cfg[section] = {name: default}
+        elif isinstance(old_section, dict) and name not in old_section:
+            old_cfg[section] = {**old_section, name: default}
+
+
 def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool,
                    inputs: dict | None = None) -> None:
     """Check the output folder: empty, or ``overwrite`` (a datagen dataset: cleared of what datagen wrote),
     or ``resume`` with the same config and inputs (a dataset made before a split existed, such as the val
-    split, resumes with any section of that split: the split is made; one made before input digests were stored
-    resumes with a warning). ``inputs``: :func:`datagen.run.inputs.input_digests` of ``cfg`` (computed when None)."""
+    split, resumes with any section of that split: the split is made; one made before a key of
+    :data:`ADDED_KEYS` existed, such as ``test.kind``, resumes with it at its default; one made before input
+    digests were stored resumes with a warning). ``inputs``: :func:`datagen.run.inputs.input_digests` of ``cfg`` (computed when None)."""
     out = Path(out)
     if resume and overwrite:
         raise GenerationError("--resume and --overwrite exclude each other: --resume continues the dataset in "
@@ -166,6 +188,7 @@ def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool
             for split in SPLITS:                # made before the split existed: the split is made fresh
                 if split not in old_cfg and not (out / split).exists():
                     old_cfg[split] = new[split]
+            _fill_added_keys(old_cfg, new)
             diff = config_differences(old_cfg, new)
             if diff:
                 raise GenerationError(f"{out}: --resume refused, the dataset was made with a different config; "

@@ -173,7 +173,8 @@ class _Job:
         self.by_scene: dict[tuple[str, int], list[Shard]] = {}
         for sh in self.shards:
             self.by_scene.setdefault(scene_key(sh), []).append(sh)
-        self.repaired = reopen_damaged_scenes(root, self.by_scene)
+        self.repaired = reopen_damaged_scenes(root, self.by_scene,
+                                              frozenset(n for n, s in SPLITS.items() if s.is_physics(cfg)))
         self.todo = pending_shards(root, self.shards)
         self.total = sum(sh.count for sh in self.shards)
         self.pending = sum(sh.count for sh in self.todo)
@@ -215,6 +216,9 @@ class _Job:
 
         cfg, root = self.cfg, self.root
         write_dataset_files(cfg, root, self.inputs)
+        if any(SPLITS[sh.split].is_physics(cfg) for sh in self.todo):   # VHACD once, before the workers
+            from ..render.physics_scenes import prepare_collision
+            prepare_collision(get_context(cfg), root)
         for key in self.by_scene:            # scenes whose shards all finished before an interruption
             self.maybe_finalize(key)
         self.defer_fusion_if_waiting()
@@ -271,9 +275,14 @@ def _preflight(cfg: PipelineConfig, ctx) -> None:
     """Settings that cannot work, caught in the parent before anything is written: a shard plan too large to
     hold (:func:`datagen.config.validation.check_plan_size`, for a config built in code: planning it would fill the
     memory first), a missing fusion source, and a pose sampler that finds no acceptable pose (e.g. a mesh 1000
-    times too large for its ``units``). The other settings were checked at load (:mod:`datagen.config.validation`)."""
+    times too large for its ``units``), and a physics split's distractor folder and bin (which need the meshes:
+    :func:`datagen.render.physics_scenes.check_physics_inputs`). The other settings were checked at load
+    (:mod:`datagen.config.validation`)."""
+    from ..render.physics_scenes import check_physics_inputs
     from ..scene.poses import PoseSamplingError
     check_plan_size(cfg)
+    if any(s.is_physics(cfg) and s.count(cfg) for s in SPLITS.values()):
+        check_physics_inputs(cfg, ctx.meshes)
     if cfg.train_fuse.count and not cfg.train_fuse.reads_dataset \
             and not resolve_path(cfg, cfg.train_fuse.source).is_dir():
         raise ConfigError(f"'train_fuse.source': {resolve_path(cfg, cfg.train_fuse.source)}: BOP split "

@@ -3,7 +3,8 @@
 The config (``dataset.yaml``) says which files were used; this says what was in them: every object's mesh,
 its material file and textures (``texture:`` or the ones its ``.mtl`` names), the lists of background photos
 (relative path and size of each file of ``backgrounds.source`` and ``test_source``, sorted as used), the scene_gt file of ``poses.sampler: scene_gt`` and
-the files of a BOP fusion source split (relative path and size). ``dataset.yaml`` stores them under
+the files of a BOP fusion source split (relative path and size), and the meshes of a physics split's
+distractor folder. ``dataset.yaml`` stores them under
 ``inputs``: ``{name: "sha256:<hex>"}``, the name saying what the file is for and where it is.
 """
 
@@ -13,8 +14,10 @@ import hashlib
 from pathlib import Path
 
 from ..config.pipeline import PipelineConfig, resolve_path
+from ..config.splits import SPLITS
 from ..models.mesh import mesh_input_files
 from ..scene import backgrounds as bgmod
+from ..scene.distractors import mesh_files
 
 __all__ = ["input_digests", "input_differences"]
 
@@ -59,6 +62,11 @@ def input_digests(cfg: PipelineConfig) -> dict[str, str]:
         p = resolve_path(cfg, cfg.poses.scene_gt)
         if p.is_file():
             out[f"poses.scene_gt {p}"] = _file_digest(p)
+    src = cfg.train_physics.distractors.source
+    if src.strip().lower() != "procedural" and any(s.is_physics(cfg) and s.count(cfg) for s in SPLITS.values()):
+        folder = resolve_path(cfg, src)
+        for f in (mesh_files(folder) if folder.is_dir() else []):
+            out[f"train_physics.distractors.source {f}"] = _file_digest(f)
     if cfg.train_fuse.count and not cfg.train_fuse.reads_dataset:
         src = resolve_path(cfg, cfg.train_fuse.source)
         if src.is_dir():

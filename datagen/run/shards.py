@@ -1,8 +1,10 @@
 """Shards: the units of generation work, their seeds, and what a worker does with one.
 
-Work is split into shards (``shard_size`` consecutive images of one BOP scene of ``scene_size`` images).
+Work is split into shards (``shard_size`` consecutive images of one BOP scene of ``scene_size`` images; a
+physics scene is one shard of ``train_physics.views`` images: :meth:`datagen.config.splits.Split.scene_size`).
 A shard writes its image files into the scene's temporary folder ``<split>/.<scene>.tmp/`` and, once all are
-written, an atomic marker ``.done_<first>.json`` holding its JSON entries. When every shard of a scene is
+written, an atomic marker ``.done_<first>.json`` holding its JSON entries (a physics scene writes its record
+``scene_physics.json`` just before). When every shard of a scene is
 done the parent writes the scene JSON files and renames the folder to ``<split>/<scene>`` (see
 :mod:`datagen.run.generate` for resume, repair and the phases).
 
@@ -83,19 +85,19 @@ class ShardResult:
 def plan_shards(cfg: PipelineConfig, objects: list[int] | None = None) -> list[Shard]:
     """Every shard of the configured splits, in a fixed order (the registry's; ``objects`` restricts the
     per-object splits)."""
-    g = cfg.generate
     oids = objects or [o.id for o in cfg.objects]
     shards = []
 
-    def add(split, oid, n, scene_base):
-        for s0 in range(0, n, g.scene_size):
-            scene_id = scene_base + s0 // g.scene_size
-            for f in range(s0, min(s0 + g.scene_size, n), g.shard_size):
-                shards.append(Shard(split, oid, scene_id, f, min(g.shard_size, n - f, s0 + g.scene_size - f), s0))
+    def add(split, oid, n, scene_base, scene_size, shard_size):
+        for s0 in range(0, n, scene_size):
+            scene_id = scene_base + s0 // scene_size
+            for f in range(s0, min(s0 + scene_size, n), shard_size):
+                shards.append(Shard(split, oid, scene_id, f, min(shard_size, n - f, s0 + scene_size - f), s0))
 
     for split in SPLITS.values():
         for oid in (oids if split.per_object else [0]):
-            add(split.name, oid, split.count(cfg), split.first_scene(oid))
+            add(split.name, oid, split.count(cfg), split.first_scene(oid), split.scene_size(cfg),
+                split.shard_size(cfg))
     return shards
 
 
@@ -153,23 +155,28 @@ def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
     tmp = tmp_scene_dir(root, shard.split, shard.scene_id)
     entries = {}
     nbytes = 0
+    record = None
     try:
         check_owner(root, run_id)
         checked = time.monotonic()
         make_scene_dirs(tmp, depth=split.depth)
         for k, im_id in enumerate(shard.im_ids):
             index = shard.first + k
-            frame = split.frame(ctx, image_rng(cfg.seed, shard.obj_id, shard.split, index), shard.obj_id, root)
+            frame = split.frame(ctx, image_rng(cfg.seed, shard.obj_id, shard.split, index), shard.obj_id, root,
+                                index)
             if time.monotonic() - checked > _OWNER_CHECK_S:
                 check_owner(root, run_id)
                 checked = time.monotonic()
             entries[im_id] = write_frame(tmp, im_id, frame, cfg.generate.jpeg_quality)
+            record = frame.scene_record if frame.scene_record is not None else record
             for p in _frame_files(tmp, im_id, frame):
                 try:
                     nbytes += p.stat().st_size
                 except FileNotFoundError:
                     raise disk_full_error(p) from None
         check_owner(root, run_id)
+        if record is not None:           # a physics scene's record (a scene is one shard), before its marker
+            bop.write_json_atomic(tmp / bop.SCENE_RECORD, record)
         bop.write_json_atomic(done_marker(tmp, shard.first), entries)
     except OSError as exc:
         if exc.errno in DISK_FULL:
@@ -211,9 +218,10 @@ def final_dir(root: Path, key: tuple[str, int]) -> Path:
     return bop.scene_dir(root, key[0], key[1])
 
 
-def reopen_damaged_scenes(root: Path, by_scene: dict) -> dict[str, list[str]]:
+def reopen_damaged_scenes(root: Path, by_scene: dict, records: frozenset = frozenset()) -> dict[str, list[str]]:
     """Check every finished scene of ``by_scene`` ({(split, scene_id): [Shard, ...]}) with
-    :func:`datagen.bop.integrity.check_scene`; a scene with damaged or missing files goes back to its temporary
+    :func:`datagen.bop.integrity.check_scene` (``records``: the splits whose scenes are physics scenes, with
+    a ``scene_physics.json``); a scene with damaged or missing files goes back to its temporary
     name with the done markers of its intact shards (rebuilt from its JSON files), so that the shards holding
     the damaged images are made again and the scene is finalised anew. Returns {"split/scene": [problem, ...]}
     of the scenes reopened.
@@ -229,7 +237,7 @@ def reopen_damaged_scenes(root: Path, by_scene: dict) -> dict[str, list[str]]:
         if not has_datagen_files(final, SCENE):
             _reopen_user_folder(root, key)
             continue
-        chk = check_scene(final, depth=SPLITS[key[0]].depth, root=Path(root))
+        chk = check_scene(final, depth=SPLITS[key[0]].depth, root=Path(root), record=key[0] in records)
         if chk.ok:
             continue
         problems = chk.problems()

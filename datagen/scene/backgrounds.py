@@ -244,7 +244,7 @@ class ProceduralBackgrounds:
         for o in range(octaves):
             gw = min(fw - 1, base * 2 ** o)
             gh = min(fh - 1, max(1, round(gw * self.lh / self.lw)))
-            grid = rng.random((gh + 1, gw + 1, 3), dtype=np.float32)
+            grid: np.ndarray = rng.random((gh + 1, gw + 1, 3), dtype=np.float32)
             if rng.random() < 0.5:  # grey octave: luminance texture rather than colour blotches
                 grid[:] = grid[..., :1]
             if grid.shape[:2] != acc.shape[:2]:

@@ -17,6 +17,7 @@ import contextlib
 import hashlib
 import logging
 import os
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +34,13 @@ log = logging.getLogger(__name__)
 
 MM = 1000.0                        # millimetres per metre: the simulator's bodies are in metres
 GRAVITY = 9.81                     # m/s^2, along -z
+#: VHACD's voxels per mesh: 1e6 fits a 170 mm object's parts to about 1 mm (2e5: 2-3 mm, so bodies float)
+VHACD_RESOLUTION = 1_000_000
+#: the bodies' collision margin (m): pybullet's default (1 mm) keeps bodies that far apart
+COLLISION_MARGIN_M = 0.0002
+#: the constraint solver's iterations a step (pybullet's default 50): 20 settle a drop as well (overlaps under
+#: 0.2 mm) in two thirds of the time
+SOLVER_ITERATIONS = 20
 
 
 @contextlib.contextmanager
@@ -87,14 +95,25 @@ def _quaternion(R: np.ndarray) -> list[float]:
     return [float(v) for v in Rotation.from_matrix(R).as_quat()]
 
 
+#: an optional folder of decompositions shared by datasets (the same names: a file there is copied, not made)
+ENV_COLLISION_CACHE = "DATAGEN_COLLISION_CACHE"
+
+
 def convex_decomposition(vertices_mm: np.ndarray, faces: np.ndarray, cache_dir: Path, name: str) -> Path:
     """The convex parts of a mesh (VHACD) as an OBJ in metres, made once and cached in ``cache_dir`` under
-    ``<name>_<content digest>.obj``: the same mesh gives the same file, another mesh another name."""
+    ``<name>_<digest of the mesh and VHACD_RESOLUTION>.obj``: the same mesh gives the same file, another mesh
+    another name. Where the environment names a folder ``DATAGEN_COLLISION_CACHE``, a file of that name there is
+    copied instead of made, and a file made is copied there too."""
     v = np.ascontiguousarray(vertices_mm, np.float64)
     f = np.ascontiguousarray(faces, np.int64)
-    digest = hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()[:12]
+    digest = hashlib.sha1(v.tobytes() + f.tobytes() + f"vhacd {VHACD_RESOLUTION}".encode()).hexdigest()[:12]
     out = Path(cache_dir) / f"{name}_{digest}.obj"
     if out.is_file():
+        return out
+    shared = Path(os.environ[ENV_COLLISION_CACHE]) / out.name if os.environ.get(ENV_COLLISION_CACHE) else None
+    if shared is not None and shared.is_file():
+        Path(cache_dir).mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out, shared.read_bytes(), unique=True)
         return out
     p = _pybullet()
     cache_dir = Path(cache_dir)
@@ -105,13 +124,16 @@ def convex_decomposition(vertices_mm: np.ndarray, faces: np.ndarray, cache_dir: 
     try:
         trimesh.Trimesh(v / MM, f, process=False).export(src)
         with _quiet_stdout():
-            p.vhacd(str(src), str(dst), str(logf), resolution=200000, maxNumVerticesPerCH=64)
+            p.vhacd(str(src), str(dst), str(logf), resolution=VHACD_RESOLUTION, maxNumVerticesPerCH=64)
         if not dst.is_file() or dst.stat().st_size == 0:
             raise PhysicsError(f"{name}: VHACD made no convex parts of the mesh")
         atomic_write_bytes(out, dst.read_bytes(), unique=True)
     finally:
         for tmp in (src, dst, logf):
             tmp.unlink(missing_ok=True)
+    if shared is not None:
+        shared.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(shared, out.read_bytes(), unique=True)
     log.info("%s: convex decomposition cached in %s", name, out)
     return out
 
@@ -119,10 +141,10 @@ def convex_decomposition(vertices_mm: np.ndarray, faces: np.ndarray, cache_dir: 
 @dataclass(frozen=True)
 class Body:
     """A body of a scene: ``key`` (the caller's: an object id or a distractor's), the collision OBJ (metres,
-    :func:`convex_decomposition`), the mesh's vertices in mm and faces (for placement and checks) and its mass
-    in kg."""
+    :func:`convex_decomposition`; None: the convex hull of the vertices, for a convex shape), the mesh's
+    vertices (V, 3) in mm and faces (F, 3) (for placement and checks) and its mass in kg."""
     key: object
-    collision: Path
+    collision: Path | None
     vertices: np.ndarray
     faces: np.ndarray
     mass: float = 0.2
@@ -154,6 +176,11 @@ class SimResult:
                 "penetration_mm": round(self.penetration_mm, 3), "inside": self.inside}
 
 
+def _disconnect(p, cid: int) -> None:
+    if p.isConnected(physicsClientId=cid):
+        p.disconnect(physicsClientId=cid)
+
+
 class World:
     """One pybullet client (DIRECT mode: no GUI), reused scene after scene by one worker."""
 
@@ -163,11 +190,12 @@ class World:
             self.cid = self.p.connect(self.p.DIRECT)
         self.time_step_s = float(time_step_s)
         self._shapes: dict = {}
+        self._finalizer = weakref.finalize(self, _disconnect, self.p, self.cid)   # a dropped world disconnects
 
     def close(self) -> None:
-        if self.cid is not None:
-            self.p.disconnect(physicsClientId=self.cid)
-            self.cid = None
+        """Disconnect from the simulator (once; also when the world is garbage-collected)."""
+        self._finalizer()
+        self.cid = None
 
     def _reset(self) -> None:
         p = self.p
@@ -175,7 +203,8 @@ class World:
         self._shapes.clear()                   # shapes do not survive a reset
         p.setGravity(0, 0, -GRAVITY, physicsClientId=self.cid)
         p.setTimeStep(self.time_step_s, physicsClientId=self.cid)
-        p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=self.cid)
+        p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, numSolverIterations=SOLVER_ITERATIONS,
+                                    physicsClientId=self.cid)
 
     def _static_box(self, half_m, pos_m, friction: float) -> int:
         p = self.p
@@ -185,49 +214,67 @@ class World:
         return uid
 
     def _surface(self, bin_mm: tuple | None, friction: float) -> list[int]:
-        """The plane (a thick box whose top is z = 0) and, with ``bin_mm`` = (inner side, wall height), four walls."""
+        """The plane (a thick box whose top is z = 0) and, with ``bin_mm`` = (inner x, inner y, wall height) or
+        (inner side, wall height), four walls around the origin."""
         ids = [self._static_box((50.0, 50.0, 0.5), (0.0, 0.0, -0.5), friction)]
         if bin_mm is not None:
-            side, height = bin_mm[0] / MM, bin_mm[1] / MM
-            t = 0.05                                       # 50 mm thick walls (no tunnelling), outside the square
+            sx_m, sy_m, height = (v / MM for v in _bin_xyh(bin_mm))
+            t = 0.05                                       # 50 mm thick walls (no tunnelling), outside the inside
             for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-                half = (t / 2, side / 2 + t, height / 2) if sx else (side / 2 + t, t / 2, height / 2)
-                pos = (sx * (side / 2 + t / 2), sy * (side / 2 + t / 2), height / 2)
+                half = (t / 2, sy_m / 2 + t, height / 2) if sx else (sx_m / 2 + t, t / 2, height / 2)
+                pos = (sx * (sx_m / 2 + t / 2), sy * (sy_m / 2 + t / 2), height / 2)
                 ids.append(self._static_box(half, pos, friction))
         return ids
 
+    def _body(self, b: Body, R: np.ndarray, t_mm, friction: float, restitution: float,
+              rolling_friction: float = 0.005) -> int:
+        """Add body ``b`` at pose (R, t mm); its collision shape is made once per scene."""
+        p = self.p
+        if b.collision is not None:
+            key = str(b.collision)
+            if key not in self._shapes:
+                self._shapes[key] = p.createCollisionShape(p.GEOM_MESH, fileName=key, physicsClientId=self.cid)
+        else:                                              # a convex shape: the hull of its vertices
+            v = np.ascontiguousarray(b.vertices, np.float64)
+            key = hashlib.sha1(v.tobytes()).hexdigest()
+            if key not in self._shapes:
+                self._shapes[key] = p.createCollisionShape(p.GEOM_MESH, vertices=(v / MM).tolist(),
+                                                           physicsClientId=self.cid)
+        uid = p.createMultiBody(b.mass, self._shapes[key], basePosition=[float(c) / MM for c in t_mm],
+                                baseOrientation=_quaternion(R), baseInertialFramePosition=[0, 0, 0],
+                                physicsClientId=self.cid)
+        p.changeDynamics(uid, -1, lateralFriction=friction, restitution=restitution,
+                         rollingFriction=rolling_friction, spinningFriction=rolling_friction,
+                         collisionMargin=COLLISION_MARGIN_M, physicsClientId=self.cid)
+        return uid
+
     def drop(self, bodies: list[Body], rng: np.random.Generator, area_mm: float, bin_mm: tuple | None = None,
              max_seconds: float = 8.0, rest_speed_mm_s: float = 5.0, rest_spin_deg_s: float = 5.0,
-             friction: float = 0.6, restitution: float = 0.1) -> SimResult:
+             friction: float = 0.6, restitution: float = 0.1, drop_height_mm: float = 5.0,
+             rolling_friction: float = 0.005) -> SimResult:
         """Drop ``bodies`` from random poses above the plane (x, y uniform over a square of side ``area_mm``, or
-        the bin's inside, less each body's radius; each body's bounding sphere just above those it overlaps in
-        x, y, so no two start in contact and none falls far) and simulate until every body is at rest (checked
-        every 0.1 s) or ``max_seconds`` have passed. The penetration reported is between a body and anything."""
+        the bin's inside (``bin_mm``: inner x, inner y, wall height, or inner side, wall height), less each
+        body's radius; each body's bounding sphere ``drop_height_mm`` above the plane, and 5 mm above those it
+        overlaps in x, y, so no two start in contact and none falls far) and simulate until every body is at
+        rest (checked every 0.1 s) or ``max_seconds`` have passed. ``rolling_friction`` (rolling and spinning
+        resistance) stops balls and cylinders rolling on for ever. The penetration reported is between a body
+        and anything."""
         p = self.p
         self._reset()
         static = self._surface(bin_mm, friction)
-        side = bin_mm[0] if bin_mm is not None else area_mm
+        side_x, side_y = _bin_xyh(bin_mm)[:2] if bin_mm is not None else (area_mm, area_mm)
         ids, spheres = [], []
         gap = 5.0                                         # mm between bounding spheres at the start
         for b in bodies:
             r = b.radius
-            half = max(side / 2 - r, 0.0)
+            half = np.array([max(side_x / 2 - r, 0.0), max(side_y / 2 - r, 0.0)])
             x, y = rng.uniform(-half, half, size=2)
-            z = r + gap
+            z = r + drop_height_mm
             for (x2, y2, z2, r2) in spheres:              # above every earlier sphere it overlaps in x, y
                 if np.hypot(x - x2, y - y2) < r + r2 + gap:
                     z = max(z, z2 + r2 + r + gap)
             spheres.append((x, y, z, r))
-            R = random_rotation(rng)
-            key = str(b.collision)
-            if key not in self._shapes:
-                self._shapes[key] = p.createCollisionShape(p.GEOM_MESH, fileName=key, physicsClientId=self.cid)
-            uid = p.createMultiBody(b.mass, self._shapes[key], basePosition=[x / MM, y / MM, z / MM],
-                                    baseOrientation=_quaternion(R), baseInertialFramePosition=[0, 0, 0],
-                                    physicsClientId=self.cid)
-            p.changeDynamics(uid, -1, lateralFriction=friction, restitution=restitution, rollingFriction=1e-4,
-                             spinningFriction=1e-4, physicsClientId=self.cid)
-            ids.append(uid)
+            ids.append(self._body(b, random_rotation(rng), (x, y, z), friction, restitution, rolling_friction))
         check_every = max(1, round(0.1 / self.time_step_s))
         steps, max_steps = 0, int(round(max_seconds / self.time_step_s))
         lin = spin = float("inf")
@@ -244,9 +291,18 @@ class World:
             R = np.asarray(p.getMatrixFromQuaternion(quat), np.float64).reshape(3, 3)
             poses.append((R, np.asarray(pos, np.float64) * MM))
         pen = self._penetration(ids, ids + static)
-        inside = all(max(abs(t[0]), abs(t[1])) <= side / 2 for _, t in poses)
+        inside = all(abs(t[0]) <= side_x / 2 and abs(t[1]) <= side_y / 2 for _, t in poses)
         return SimResult(poses, bool(lin < rest_speed_mm_s and spin < rest_spin_deg_s), lin, spin,
                          steps * self.time_step_s, pen, inside)
+
+    def penetration(self, bodies: list[Body], poses: list, bin_mm: tuple | None = None) -> float:
+        """The deepest overlap (mm, >= 0) of ``bodies`` at ``poses`` ((R_m2w, t_m2w mm) each, e.g. placed by
+        :func:`place_on_surface`) between two bodies or with the plane and walls, by the simulator's closest
+        points, without simulating."""
+        self._reset()
+        static = self._surface(bin_mm, 0.6)
+        ids = [self._body(b, R, t, 0.6, 0.1) for b, (R, t) in zip(bodies, poses)]
+        return self._penetration(ids, ids + static)
 
     def _speeds(self, ids) -> tuple[float, float]:
         lin = spin = 0.0
@@ -267,18 +323,28 @@ class World:
         return deepest
 
 
+def _bin_xyh(bin_mm) -> tuple[float, float, float]:
+    """(inner x, inner y, wall height) mm of a bin given as those three or as (inner side, wall height)."""
+    v = [float(x) for x in bin_mm]
+    return (v[0], v[1], v[2]) if len(v) == 3 else (v[0], v[0], v[1])
+
+
 _STABLE: dict = {}                 # mesh content digest -> (transforms, probabilities): computed once a process
+_STABLE_MAX = 64                   # entries kept (procedural distractors are new meshes every scene)
 
 
 def stable_poses(vertices_mm: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The mesh's stable resting poses on a plane (trimesh, from its convex hull): (n, 4, 4) transforms that put
-    the mesh on z = 0 (translations in mm) and their (n,) probabilities; computed once per mesh and process."""
+    the mesh on z = 0 (translations in mm) and their (n,) probabilities; computed once per mesh and process (the
+    last 64 meshes are kept)."""
     v = np.ascontiguousarray(vertices_mm, np.float64)
     f = np.ascontiguousarray(faces, np.int64)
     key = hashlib.sha1(v.tobytes() + f.tobytes()).hexdigest()
     if key not in _STABLE:
         hull = trimesh.Trimesh(v, f, process=False).convex_hull
         T, prob = trimesh.poses.compute_stable_poses(hull, n_samples=1, sigma=0.0)
+        if len(_STABLE) >= _STABLE_MAX:
+            _STABLE.pop(next(iter(_STABLE)))
         _STABLE[key] = (np.asarray(T, np.float64), np.asarray(prob, np.float64))
     T, prob = _STABLE[key]
     return T.copy(), prob.copy()

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..bop.format import load_scene_gt
 from ..config.pipeline import check_range
@@ -67,7 +68,7 @@ class PoseSample(NamedTuple):
 # --------------------------------------------------------------------------------------------- rotations
 
 
-def axis_angle_rotation(axis: Sequence[float], angle_rad: float) -> np.ndarray:
+def axis_angle_rotation(axis: ArrayLike, angle_rad: float) -> np.ndarray:
     """Rotation (3, 3) by ``angle_rad`` about the unit vector ``axis`` (right-hand rule; Rodrigues)."""
     a = np.asarray(axis, np.float64).reshape(3)
     n = np.linalg.norm(a)
@@ -78,7 +79,7 @@ def axis_angle_rotation(axis: Sequence[float], angle_rad: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle_rad) * k + (1.0 - np.cos(angle_rad)) * (k @ k)
 
 
-def rotation_between(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
+def rotation_between(a: ArrayLike, b: ArrayLike) -> np.ndarray:
     """The smallest rotation (3, 3) taking direction ``a`` to direction ``b`` (about the axis a x b).
 
     Antiparallel directions turn by pi about an axis perpendicular to ``a``."""
@@ -114,7 +115,7 @@ def random_rotation_within(rng: np.random.Generator, max_angle_rad: float) -> np
     return axis_angle_rotation(axis, rng.uniform(0.0, max_angle_rad))
 
 
-def look_at_rotation(viewpoint: Sequence[float], up: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at_rotation(viewpoint: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> np.ndarray:
     """R_m2c (3, 3) of a camera placed in direction ``viewpoint`` from the model origin, looking at the origin.
 
     Args:
@@ -180,6 +181,12 @@ def _range(name: str, value, lo: float = -np.inf, hi: float = np.inf) -> tuple[f
     return check_range(value, name, lo, hi, error=PoseSamplingError)
 
 
+def _radians(deg: tuple[float, float]) -> tuple[float, float]:
+    """A (lo, hi) range in degrees, in radians (Python floats)."""
+    lo, hi = (float(a) for a in np.deg2rad(deg))
+    return lo, hi
+
+
 # ------------------------------------------------------------------------------------------------ sphere
 
 
@@ -223,7 +230,7 @@ class SpherePoseSampler:
         self.azimuth_deg = _range("azimuth_deg", azimuth_deg, -360.0, 360.0)
         # the full turn draws from exactly [-pi, pi), as before the band existed (the same poses, byte for byte)
         self._azim = (-np.pi, np.pi) if tuple(self.azimuth_deg) == (-180.0, 180.0) else \
-            tuple(float(a) for a in np.deg2rad(self.azimuth_deg))
+            _radians(self.azimuth_deg)
         self.distance_mm = _range("distance_mm", distance_mm, 0.0)
         if self.distance_mm[0] <= 0.0:
             raise PoseSamplingError(f"distance_mm must be > 0, got {list(self.distance_mm)}")

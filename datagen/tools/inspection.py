@@ -6,7 +6,8 @@ atan2(c_y, c_x) and elevation asin(c_z / |c|), in degrees.
 
 Completeness, against ``dataset.yaml`` (what the run was asked to make): every object's model and keypoints,
 every split of the registry (:mod:`datagen.config.splits`) with a non-zero count, that count of images of every
-object in a per-object split (``train_render``) and in all in the others, and no unfinished (temporary) scene.
+object in a per-object split (``train_render``) and in all in the others, and no unfinished (temporary) scene;
+a physics scene's ``scene_physics.json`` (datagen.bop.integrity).
 Damage, in every finished scene (datagen.bop.integrity): each image's files exist, are not empty and end as their
 format ends; with ``verify`` every file is decoded too.
 The report lists each problem in ``problems``; the command exits 1 when there is any.
@@ -23,7 +24,7 @@ import numpy as np
 from ..bop import format as bop
 from ..bop.files import atomic_write_bytes
 from ..bop.integrity import check_scene
-from ..config.splits import SPLITS
+from ..config.splits import PHYSICS, SPLITS
 from ..errors import DatagenError
 from ..geometry import project_points
 from ..scene.backgrounds import image_size
@@ -81,6 +82,8 @@ def _expected(root: Path, problems: list) -> dict | None:
         exp = {"objects": sorted(int(o["id"]) for o in cfg.get("objects") or [])}
         for split in SPLITS:
             exp[split] = int((cfg.get(split) or {}).get("count", 0))
+        exp["physics_splits"] = [n for n, s in SPLITS.items()
+                                 if s.physics or (cfg.get(n) or {}).get("kind") == PHYSICS]
     except (KeyError, TypeError, ValueError) as exc:
         problems.append(f"{root / 'dataset.yaml'}: its config is malformed ({exc})")
         return None
@@ -116,7 +119,8 @@ def _split_stats(recs: list, W: int, H: int) -> dict:
     }
 
 
-def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: int = 16, seed: int = 0,
+# split pending: physics split in flight
+def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: int = 16, seed: int = 0,  # noqa: C901, PLR0915
                     verify: bool = False) -> dict:
     """Summarise a dataset, check it against its ``dataset.yaml`` and for damaged files (``verify``: decode
     every file), and write a contact sheet PNG of ``samples`` intact images (default ``root/inspect.png``;
@@ -177,8 +181,8 @@ def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: 
                                 f"--resume finishes it)")
         recs = []
         for scene in bop.list_scenes(split_dir):
-            chk = check_scene(scene, depth=spec.depth, decode=verify, size=size, root=root) \
-                if ours or verify else None
+            chk = check_scene(scene, depth=spec.depth, decode=verify, size=size, root=root,
+                              record=split in (expected or {}).get("physics_splits", ())) if ours or verify else None
             if chk is not None:
                 problems += chk.problems()
                 if chk.scene_problems:

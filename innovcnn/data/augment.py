@@ -24,6 +24,7 @@ two rows.
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import cv2
 import numpy as np
@@ -125,7 +126,7 @@ def sample_affine(mask: np.ndarray, out_hw: tuple[int, int], rng: np.random.Gene
         return G
     q = transform_points(_about(c, s, theta), pts)
     h, w = out_hw
-    best_d, best_f = None, -1.0
+    best_d, best_f = np.zeros(2), -1.0       # the first try replaces them (f >= 0)
     for _ in range(_CROP_TRIES):
         d = rng.uniform([0.0, 0.0], [w - 1.0, h - 1.0]) - c
         f = _inside_fraction(q + d, out_hw)
@@ -225,7 +226,7 @@ def color_jitter(img: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) 
     c = rng.uniform(max(0.0, 1 - cfg.contrast), 1 + cfg.contrast)
     s = rng.uniform(max(0.0, 1 - cfg.saturation), 1 + cfg.saturation)
     hshift = rng.uniform(-cfg.hue, cfg.hue)
-    x = img.astype(np.float32)
+    x: np.ndarray = img.astype(np.float32)
     for op in order:
         if op == 0 and cfg.brightness > 0:
             x *= b
@@ -237,11 +238,12 @@ def color_jitter(img: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) 
             g = cv2.cvtColor(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
             x = cv2.addWeighted(x, s, g, 1 - s, 0.0)
         elif op == 3 and cfg.hue > 0:
-            hsv = cv2.cvtColor(x * (1.0 / 255.0), cv2.COLOR_RGB2HSV)  # float: H in degrees [0, 360)
+            # float32 in, float32 out (cv2's stubs type the result as integer or floating)
+            hsv = cast(np.ndarray, cv2.cvtColor(x * (1.0 / 255.0), cv2.COLOR_RGB2HSV))  # H in degrees [0, 360)
             h = hsv[..., 0]
             h += (hshift * 360.0) % 360.0                           # in [0, 720)
             np.subtract(h, 360.0, out=h, where=h >= 360.0)          # wrap into [0, 360)
-            x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+            x = cast(np.ndarray, cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB))
             x *= 255.0
         else:
             continue

@@ -130,6 +130,53 @@ def _check_listed(root: Path, splits: tuple, wanted: frozenset, have: set) -> No
                            f"not have ({len(missing)} such)")
 
 
+class _Scan:
+    """What indexing the splits collects: per sample kept, its files, pose, camera, 2D keypoints (None where
+    the split has no ``scene_kpts.json``) and (split index, scene_id, im_id, inst); and over the splits, the
+    object ids seen, every (split index, scene_id, im_id) and the number of instances below min_visib_fract."""
+
+    def __init__(self) -> None:
+        self.rgb: list[str] = []
+        self.msk: list[str] = []
+        self.Rs: list[np.ndarray] = []
+        self.ts: list[np.ndarray] = []
+        self.Ks: list[np.ndarray] = []
+        self.kps: list[np.ndarray | None] = []
+        self.where: list[tuple[int, int, int, int]] = []
+        self.ids_seen: set[int] = set()
+        self.images: set[tuple[int, int, int]] = set()   # every image of the splits, whatever it shows
+        self.n_low = 0
+
+    def add(self, si: int, rec, inst) -> None:
+        self.rgb.append(str(rec.rgb))
+        self.msk.append(str(inst.mask_visib))
+        self.Rs.append(inst.R_m2c)
+        self.ts.append(inst.t_m2c)
+        self.Ks.append(rec.K)
+        self.kps.append(None if inst.kpts_2d is None else np.asarray(inst.kpts_2d, np.float64))
+        self.where.append((si, rec.scene_id, rec.im_id, inst.inst))
+
+
+def _below_visib(split_dir: Path, rec, inst, min_visib: float) -> bool:
+    """Whether an instance is less visible than ``min_visib``; refuse one without ``visib_fract``."""
+    vf = inst.info.get("visib_fract")
+    if vf is None:
+        raise DatasetError(
+            f"{split_dir / f'{rec.scene_id:06d}' / 'scene_gt_info.json'}: no visib_fract "
+            f"for image {rec.im_id} instance {inst.inst} (needed by min_visib_fract)")
+    return vf < min_visib
+
+
+def _check_sample_files(rgb: list[str], msk: list[str]) -> None:
+    """Refuse a missing image file, then a missing mask file (the first of each, in sample order)."""
+    for p in rgb:
+        if not os.path.isfile(p):
+            raise DatasetError(f"image file not found: {p}")
+    for p in msk:
+        if not os.path.isfile(p):
+            raise DatasetError(f"mask file not found: {p}")
+
+
 def normalize_image(img: np.ndarray) -> np.ndarray:
     """(h, w, 3) uint8 RGB -> (3, h, w) float32 ``(rgb / 255 - IMAGENET_MEAN) / IMAGENET_STD``."""
     out = np.empty((3,) + img.shape[:2], np.float32)
@@ -230,52 +277,63 @@ class PoseDataset(Dataset):
 
     def _index(self, root: Path, min_visib: float, check_files: bool, num_keypoints: int | None) -> None:
         present = sorted(p.name for p in root.iterdir() if p.is_dir())
-        rgb, msk, Rs, ts, Ks, kps, where = [], [], [], [], [], [], []
-        ids_seen: set[int] = set()
-        images: set = set()   # every (split index, scene_id, im_id) of the splits, whatever it shows
-        n_low = 0
+        scan = _Scan()
         for si, split in enumerate(self.splits):
-            split_dir = root / split
-            if not split_dir.is_dir():
-                raise DatasetError(f"{root}: no split '{split}' (folders there: {present})")
-            try:
-                for rec in iter_split(split_dir):
-                    images.add((si, rec.scene_id, rec.im_id))
-                    if self._image_ids is not None and rec.im_id not in self._image_ids:
-                        continue
-                    for inst in rec.instances:
-                        ids_seen.add(inst.obj_id)
-                        if inst.obj_id != self.obj_id:
-                            continue
-                        _check_finite(split_dir, rec, inst)
-                        if min_visib > 0:
-                            vf = inst.info.get("visib_fract")
-                            if vf is None:
-                                raise DatasetError(
-                                    f"{split_dir / f'{rec.scene_id:06d}' / 'scene_gt_info.json'}: no visib_fract "
-                                    f"for image {rec.im_id} instance {inst.inst} (needed by min_visib_fract)")
-                            if vf < min_visib:
-                                n_low += 1
-                                continue
-                        rgb.append(str(rec.rgb))
-                        msk.append(str(inst.mask_visib))
-                        Rs.append(inst.R_m2c)
-                        ts.append(inst.t_m2c)
-                        Ks.append(rec.K)
-                        kps.append(None if inst.kpts_2d is None else np.asarray(inst.kpts_2d, np.float64))
-                        where.append((si, rec.scene_id, rec.im_id, inst.inst))
-            except BopError as exc:
-                raise DatasetError(str(exc)) from None
+            self._scan_split(root, si, split, present, min_visib, scan)
         if self._image_ids is not None:
-            _check_listed(root, self.splits, self._image_ids, {im for _, _, im in images})
-        if not rgb:
-            if self.obj_id in ids_seen:
+            _check_listed(root, self.splits, self._image_ids, {im for _, _, im in scan.images})
+        if not scan.rgb:
+            if self.obj_id in scan.ids_seen:
                 raise DatasetError(f"{root}: no instance of object {self.obj_id} with visib_fract >= {min_visib} "
-                                   f"in {', '.join(self.splits)} ({n_low} below)")
+                                   f"in {', '.join(self.splits)} ({scan.n_low} below)")
             raise DatasetError(f"{root}: object {self.obj_id} not in {', '.join(self.splits)} "
-                               f"(objects there: {sorted(ids_seen)})")
+                               f"(objects there: {sorted(scan.ids_seen)})")
 
         kp_file = root / "keypoints.json"
+        own = self._set_keypoints(kp_file)     # False: scene_kpts.json holds other keypoints, project these
+        self.num_keypoints = int(self.kpts_3d.shape[0])
+        if num_keypoints is not None and int(num_keypoints) != self.num_keypoints:
+            raise DatasetError(f"{kp_file}: object {self.obj_id} has {self.num_keypoints} keypoints, "
+                               f"the config asks for {num_keypoints}")
+        kps = self._keypoints_2d(root, scan, project_all=not own)
+        if check_files:
+            _check_sample_files(scan.rgb, scan.msk)
+        # numpy arrays, not lists of objects: cheap to pickle into workers, no refcount copy-on-write
+        self._rgb = np.array(scan.rgb)
+        self._mask = np.array(scan.msk)
+        self._R = np.stack(scan.Rs).astype(np.float64)
+        self._t = np.stack(scan.ts).astype(np.float64)
+        self._K = np.stack(scan.Ks).astype(np.float64)
+        self._kpts = np.stack(kps).astype(np.float64)
+        self._where = np.array(scan.where, np.int64)
+        self.images = frozenset(scan.images)
+
+    def _scan_split(self, root: Path, si: int, split: str, present: list[str], min_visib: float,
+                    scan: _Scan) -> None:
+        """Add the instances of the served object in split ``si`` (named ``split``) to ``scan``."""
+        split_dir = root / split
+        if not split_dir.is_dir():
+            raise DatasetError(f"{root}: no split '{split}' (folders there: {present})")
+        try:
+            for rec in iter_split(split_dir):
+                scan.images.add((si, rec.scene_id, rec.im_id))
+                if self._image_ids is not None and rec.im_id not in self._image_ids:
+                    continue
+                for inst in rec.instances:
+                    scan.ids_seen.add(inst.obj_id)
+                    if inst.obj_id != self.obj_id:
+                        continue
+                    _check_finite(split_dir, rec, inst)
+                    if min_visib > 0 and _below_visib(split_dir, rec, inst, min_visib):
+                        scan.n_low += 1
+                        continue
+                    scan.add(si, rec, inst)
+        except BopError as exc:
+            raise DatasetError(str(exc)) from None
+
+    def _set_keypoints(self, kp_file: Path) -> bool:
+        """Set ``kpts_3d``: the given keypoints, else those of ``keypoints.json``. False where the given ones
+        differ from the dataset's own (its ``scene_kpts.json`` then holds other keypoints' projections)."""
         own = None
         if kp_file.is_file() or self._keypoints is None:
             if not kp_file.is_file():
@@ -290,38 +348,25 @@ class PoseDataset(Dataset):
             own = kpts_all.get(self.obj_id)
         if self._keypoints is None:
             self.kpts_3d = np.asarray(own, np.float64)
-        else:
-            self.kpts_3d = self._keypoints
-            if own is None or np.shape(own) != self.kpts_3d.shape or not np.array_equal(own, self.kpts_3d):
-                kps = [None] * len(kps)        # scene_kpts.json holds other keypoints: project these
-        self.num_keypoints = int(self.kpts_3d.shape[0])
-        if num_keypoints is not None and int(num_keypoints) != self.num_keypoints:
-            raise DatasetError(f"{kp_file}: object {self.obj_id} has {self.num_keypoints} keypoints, "
-                               f"the config asks for {num_keypoints}")
-        for j, k2 in enumerate(kps):
-            if k2 is None:  # a real BOP split: project the 3D keypoints with the pose and K
-                kps[j] = project_points(self.kpts_3d, Rs[j], ts[j], Ks[j])
+            return True
+        self.kpts_3d = self._keypoints
+        return not (own is None or np.shape(own) != self.kpts_3d.shape or not np.array_equal(own, self.kpts_3d))
+
+    def _keypoints_2d(self, root: Path, scan: _Scan, project_all: bool) -> list[np.ndarray]:
+        """The samples' 2D keypoints: those of ``scene_kpts.json``, else (or with ``project_all``) the projections
+        of ``kpts_3d``; refuse a sample whose ``scene_kpts.json`` holds another number of keypoints."""
+        out = []
+        for j, k2 in enumerate(scan.kps):
+            if project_all or k2 is None:  # a real BOP split, or other keypoints: project with the pose and K
+                out.append(project_points(self.kpts_3d, scan.Rs[j], scan.ts[j], scan.Ks[j]))
             elif k2.shape != (self.num_keypoints, 2):
-                si, scene, im, inst = where[j]
+                si, scene, im, inst = scan.where[j]
                 raise DatasetError(
                     f"{root / self.splits[si] / f'{scene:06d}' / 'scene_kpts.json'}: image {im} instance {inst} "
                     f"has {k2.shape[0]} keypoints, keypoints.json has {self.num_keypoints} for object {self.obj_id}")
-        if check_files:
-            for p in rgb:
-                if not os.path.isfile(p):
-                    raise DatasetError(f"image file not found: {p}")
-            for p in msk:
-                if not os.path.isfile(p):
-                    raise DatasetError(f"mask file not found: {p}")
-        # numpy arrays, not lists of objects: cheap to pickle into workers, no refcount copy-on-write
-        self._rgb = np.array(rgb)
-        self._mask = np.array(msk)
-        self._R = np.stack(Rs).astype(np.float64)
-        self._t = np.stack(ts).astype(np.float64)
-        self._K = np.stack(Ks).astype(np.float64)
-        self._kpts = np.stack(kps).astype(np.float64)
-        self._where = np.array(where, np.int64)
-        self.images = frozenset(images)
+            else:
+                out.append(k2)
+        return out
 
     # ------------------------------------------------------------------------------------------ access
 

@@ -57,10 +57,10 @@ def target_indices(ds, obj_id: int, targets_file: str | None, image_list: str | 
     ids = None
     if image_list:
         ids = read_image_list(image_list)
-        missing = sorted(ids - {im for _, im in have})
-        if missing:
-            raise SelectionError(f"{image_list}: names image {missing[0]}, which the split '{ds.splits[0]}' of "
-                                  f"{ds.root} does not have ({len(missing)} such)")
+        missing_ids = sorted(ids - {im for _, im in have})
+        if missing_ids:
+            raise SelectionError(f"{image_list}: names image {missing_ids[0]}, which the split '{ds.splits[0]}' of "
+                                  f"{ds.root} does not have ({len(missing_ids)} such)")
     out = []
     for i in range(len(ds)):
         w = ds.info(i)

@@ -18,6 +18,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -148,7 +149,7 @@ class _Batch:
     infos: list
     p: PVNetPass
     K_src: list
-    gts: list
+    gts: list[tuple[np.ndarray, np.ndarray]]
     kpts_np: list
     kpts_gt: torch.Tensor
     scale: list
@@ -214,6 +215,51 @@ class _CurveRecorder:
         self.seconds += time.perf_counter() - t0
 
 
+def _refined(chain: Inference, batch: _Batch, obj: ObjectModel, recorder: _CurveRecorder, ev: EvaluateConfig,
+             t_pv: float, curve: dict) -> tuple:
+    """The Innovation CNN's refinement of a batch: (final poses, per-image rows); adds the batch's state
+    distances and ADD(-S) at the recorded iterations to ``curve``."""
+    t_ref = time.perf_counter()
+    rr = chain.refine(batch.p, callback=recorder)
+    t_cb = recorder.seconds
+    posesT = chain.poses(batch.p, rr.X, batch.s0, ev.t_max)
+    t_ref_end = time.perf_counter() - t_cb
+    scoresT, sdT = _scores(batch, posesT, rr.X, obj)
+    # PVNet's time plus the refinement's (the curve's extra voting at recorded t left out)
+    t_in = t_pv + (t_ref_end - t_ref) / len(batch.samples)
+    for t in sorted(recorder.record_ts):
+        # the callback ran at every t until all images stopped; later t keep the final state
+        sds, scores, _ = recorder.at.get(t, (sdT, scoresT, posesT))
+        curve["sd"][t] += [float(v) for v in sds]
+        curve["add_ok"][t] += [bool(sc["add_ok"]) for sc in scores]
+        curve["add"][t] += [sc["add"] for sc in scores]
+    rows = []
+    for b, r in enumerate(_rows(batch, posesT, sdT, scoresT, t_in)):
+        r.update(iterations=int(rr.iterations[b]), converged=bool(rr.converged[b]))
+        rows.append(r)
+    return posesT, rows
+
+
+def _overlays(batch: _Batch, shown: set, recorder: _CurveRecorder | None, overlay_ts: list, poses0: list,
+              posesT: list) -> list:
+    """The overlays of a batch's images among ``shown`` (sample positions): the poses at ``overlay_ts`` with
+    a refinement (``recorder``), else PVNet's."""
+    out = []
+    for b in range(len(batch.samples)):
+        if batch.s0 + b not in shown:
+            continue
+        src = batch.p.sources[b] if batch.p.sources is not None else read_image(batch.infos[b]["rgb"])
+        if recorder is not None:
+            steps = [(t, recorder.at.get(t, (None, None, posesT))[2][b]) for t in overlay_ts]
+        else:
+            steps = [(0, poses0[b])]
+        out.append({"image": src, "K": batch.K_src[b], "gt": batch.gts[b], "steps": steps,
+                    "kpts": [(t, transform_points(np.linalg.inv(batch.p.affines[b]), q["kpts_2d"]))
+                             for t, q in steps],
+                    "kpts_gt": batch.infos[b]["kpts_2d"]})
+    return out
+
+
 @torch.no_grad()
 def evaluate_models(models: LoadedModels, ds: PoseDataset, order: list, obj: ObjectModel, ev: EvaluateConfig,
                     overlay_dir: str | Path | None = None, progress: bool = True) -> dict:
@@ -231,8 +277,8 @@ def evaluate_models(models: LoadedModels, ds: PoseDataset, order: list, obj: Obj
     res_pv, res_in, overlays = [], [], []
     overlay_ts = [0, ev.t_max // 3, 2 * ev.t_max // 3, ev.t_max]
     record_ts = set(range(0, ev.t_max + 1, max(1, ev.record_every))) | set(overlay_ts)
-    curve = {"t": sorted(record_ts), "sd": {t: [] for t in record_ts}, "add_ok": {t: [] for t in record_ts},
-             "add": {t: [] for t in record_ts}}
+    curve: dict[str, Any] = {"t": sorted(record_ts), "sd": {t: [] for t in record_ts},
+                             "add_ok": {t: [] for t in record_ts}, "add": {t: [] for t in record_ts}}
 
     # the images shown: drawn at random (from ev.seed), not chosen by how well they score
     shown = set(np.random.default_rng([ev.seed, obj.obj_id, 11]).choice(n, size=min(ev.overlays, n),
@@ -248,36 +294,10 @@ def evaluate_models(models: LoadedModels, ds: PoseDataset, order: list, obj: Obj
         posesT, recorder = poses0, None
         if innov is not None:
             recorder = _CurveRecorder(chain, batch, obj, record_ts, (sd0, scores0, poses0))
-            t_ref = time.perf_counter()
-            rr = chain.refine(batch.p, callback=recorder)
-            t_cb = recorder.seconds
-            posesT = chain.poses(batch.p, rr.X, s0, ev.t_max)
-            t_ref_end = time.perf_counter() - t_cb
-            scoresT, sdT = _scores(batch, posesT, rr.X, obj)
-            # PVNet's time plus the refinement's (the curve's extra voting at recorded t left out)
-            t_in = t_pv + (t_ref_end - t_ref) / nb
-            for t in sorted(record_ts):
-                # the callback ran at every t until all images stopped; later t keep the final state
-                sds, scores, _ = recorder.at.get(t, (sdT, scoresT, posesT))
-                curve["sd"][t] += [float(v) for v in sds]
-                curve["add_ok"][t] += [bool(sc["add_ok"]) for sc in scores]
-                curve["add"][t] += [sc["add"] for sc in scores]
-            for b, r in enumerate(_rows(batch, posesT, sdT, scoresT, t_in)):
-                r.update(iterations=int(rr.iterations[b]), converged=bool(rr.converged[b]))
-                res_in.append(r)
+            posesT, rows = _refined(chain, batch, obj, recorder, ev, t_pv, curve)
+            res_in += rows
         if overlay_dir is not None:
-            for b in range(nb):
-                if s0 + b not in shown:
-                    continue
-                src = batch.p.sources[b] if batch.p.sources is not None else read_image(batch.infos[b]["rgb"])
-                if recorder is not None:
-                    steps = [(t, recorder.at.get(t, (None, None, posesT))[2][b]) for t in overlay_ts]
-                else:
-                    steps = [(0, poses0[b])]
-                overlays.append({"image": src, "K": batch.K_src[b], "gt": batch.gts[b], "steps": steps,
-                                 "kpts": [(t, transform_points(np.linalg.inv(batch.p.affines[b]), q["kpts_2d"]))
-                                          for t, q in steps],
-                                 "kpts_gt": batch.infos[b]["kpts_2d"]})
+            overlays += _overlays(batch, shown, recorder, overlay_ts, poses0, posesT)
         bar.update(nb)
     bar.close()
     if overlay_dir is not None:

@@ -26,7 +26,7 @@ from ..data.dataset import normalize_image
 from ..errors import EvaluationError, TrainError
 from ..fields import normalize_field
 from ..nets.checkpoints import load_checkpoint, model_from_checkpoint, resolve_device
-from ..nets.precision import resolve_precision
+from ..nets.precision import Precision, resolve_precision
 from ..pnp import PnPError, solve_pnp
 from ..voting import ransac_voting
 from .refine import RefineResult, network_innovation, refine
@@ -45,7 +45,7 @@ class LoadedModels:
     zoom_fill: float | None
     num_keypoints: int
     device: torch.device
-    precision: object
+    precision: Precision
     innov: torch.nn.Module | None = None
     kpts_3d: np.ndarray | None = None     # (K, 3) mm, the keypoints the PVNet was trained on (newer checkpoints)
     budgets: dict | None = None           # {"pvnet": budget, "innov": budget}: the checkpoints' training budgets
@@ -217,6 +217,7 @@ class Inference:
         """Algorithm 1 from X(0) in the pass's mask with the Innovation CNN (:func:`innovcnn.infer.refine.refine`);
         ``callback(t, X(t), active)`` sees every iteration."""
         m, ev = self.models, self.ev
+        assert m.innov is not None, "refine() needs the models' Innovation CNN"
         return refine(p.X0, p.mask, network_innovation(m.innov, m.precision.input(p.img), m.precision),
                       alpha=ev.alpha, t_max=ev.t_max, tol=ev.tol, callback=callback)
 

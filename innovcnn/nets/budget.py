@@ -21,6 +21,7 @@ import os
 import platform
 import time
 from pathlib import Path
+from typing import TypedDict
 
 log = logging.getLogger(__name__)
 
@@ -28,9 +29,23 @@ __all__ = ["UNIT_STEP", "cpu_model", "available_cores", "cores_per_rank", "resol
            "budget_record", "write_unit", "remeasure_unit", "read_unit", "recorded_unit", "UNIT_FILE",
            "format_budget", "with_units"]
 
+
+class UnitStep(TypedDict):
+    """The settings of the budget unit's reference step (:data:`UNIT_STEP`)."""
+    model: str
+    height: int
+    width: int
+    net_width: float
+    batch: int
+    num_keypoints: int
+    precision: str
+    channels_last: bool
+    compile: bool
+
+
 #: the reference step of the budget unit
-UNIT_STEP = {"model": "pvnet", "height": 96, "width": 128, "net_width": 0.5, "batch": 16, "num_keypoints": 9,
-             "precision": "fp32", "channels_last": True, "compile": False}
+UNIT_STEP: UnitStep = {"model": "pvnet", "height": 96, "width": 128, "net_width": 0.5, "batch": 16,
+                       "num_keypoints": 9, "precision": "fp32", "channels_last": True, "compile": False}
 UNIT_FILE = "budget_unit.json"
 
 
@@ -84,7 +99,9 @@ def measure_unit_ms(steps: int = 6, warmup: int = 2, threads: int | None = None)
         B, H, W, K = UNIT_STEP["batch"], UNIT_STEP["height"], UNIT_STEP["width"], UNIT_STEP["num_keypoints"]
         with torch.random.fork_rng():
             torch.manual_seed(0)
-            net = PVNet(K, width=UNIT_STEP["net_width"]).to(memory_format=torch.channels_last).train()
+            net = PVNet(K, width=UNIT_STEP["net_width"])
+            # torch's stubs of Module.to omit memory_format (documented and supported)
+            net = net.to(memory_format=torch.channels_last).train()  # type: ignore[call-overload]
         opt = torch.optim.Adam(net.parameters(), 1e-3)
         x = torch.randn(B, 3, H, W, generator=g).contiguous(memory_format=torch.channels_last)
         mask = (torch.rand(B, H, W, generator=g) > 0.8).long()

@@ -146,7 +146,7 @@ def save_checkpoint(path: Path, model: torch.nn.Module, optimizer, meta: dict, s
     one); ``meta`` holds only plain types."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    net = model.module if hasattr(model, "module") else model
+    net = getattr(model, "module", model)   # the module inside a DDP wrapper
     obj = {"format": "innovcnn-checkpoint", "version": CKPT_VERSION, "model": net.state_dict(),
            "optimizer": optimizer.state_dict() if optimizer is not None else {}, "meta": meta}
     if scaler is not None:

@@ -60,7 +60,8 @@ class Precision:
     def prepare(self, module: torch.nn.Module) -> torch.nn.Module:
         """Put a module's weights in the chosen memory format (in place); returns it."""
         if self.channels_last:
-            module.to(memory_format=torch.channels_last)
+            # torch's stubs of Module.to omit memory_format (documented and supported)
+            module.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         return module
 
     def input(self, x: torch.Tensor) -> torch.Tensor:

@@ -93,6 +93,7 @@ class MetricsHook(Hook):
         self.fh = open(path, "a") if path is not None else None
 
     def write(self, rec: dict) -> None:
+        assert self.fh is not None, "metrics written on a rank without a metrics file"
         self.fh.write(json.dumps(rec) + "\n")
         self.fh.flush()
 

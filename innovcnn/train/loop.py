@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from datagen.config.pipeline import to_dict
 
-from ..config import learning_rate
+from ..config import PVNetTrainConfig, learning_rate
 from ..data.dataset import DatasetError, PoseDataset
 from ..data.sources import training_sources
 from ..errors import TrainError
@@ -41,7 +41,7 @@ from .loader import (
     init_distributed,
     loader_workers,
 )
-from .steps import STEPS
+from .steps import STEPS, InnovationStep, PVNetStep
 
 log = logging.getLogger(__name__)
 
@@ -88,13 +88,13 @@ class Run:
     steps, ``last``: ``max_steps`` reached; ``run_loss`` / ``run_n``: the epoch's summed loss and batches)."""
     kind: str
     obj_id: int
-    tc: object
+    tc: PVNetTrainConfig                # or its subclass InnovTrainConfig
     data_root: str | Path
     rdir: Path
     rank: int
     world: int
     dev: torch.device
-    stepper: object                    # innovcnn.train.steps.PVNetStep or InnovationStep
+    stepper: PVNetStep | InnovationStep
     net: torch.nn.Module               # the eager module (its weights are checked finite)
     model: torch.nn.Module             # net, DDP-wrapped under torchrun: what validation and checkpoints take
     optimizer: torch.optim.Optimizer
@@ -111,7 +111,7 @@ class Run:
     losses: dict = field(default_factory=dict)
     updates: int = 0
     last: bool = False
-    run_loss: object = 0.0
+    run_loss: float | torch.Tensor = 0.0
     run_n: int = 0
     saved_budget: dict | None = None
 

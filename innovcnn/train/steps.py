@@ -102,6 +102,7 @@ def innov_step(net, optimizer, img, X0, Xgt, mask, tc: InnovTrainConfig, scaler=
         step_dir = out["innov"].detach().float() if tc.update == "predicted" else (X - Xgt)
         X = (X - tc.alpha * step_dir) * m
     if tc.backprop == "end":
+        assert total is not None, "T >= 1 updates"
         optimizer.zero_grad(set_to_none=True)
         backward_step(total / tc.T, optimizer, scaler)
         steps += 1
@@ -125,7 +126,9 @@ class _Step:
 
     def __init__(self, tc, num_keypoints: int, device: torch.device, prec: Precision | None = None):
         self.tc, self.num_keypoints, self.dev, self.prec = tc, int(num_keypoints), device, prec
-        self.model = self.optimizer = self.scaler = None
+        self.model: torch.nn.Module | None = None
+        self.optimizer: torch.optim.Optimizer | None = None
+        self.scaler = None
         self.record: dict = {}         # what the run's records (checkpoint meta, config.yaml) add for this step
 
     @property
@@ -157,6 +160,12 @@ class _Step:
         """Train on batch ``b`` (number ``index`` of ``epoch``). Returns (losses as detached 0-dim tensors, or
         (T,) for per-update values; the optimiser steps taken)."""
         raise NotImplementedError
+
+    def _bound(self) -> tuple[torch.nn.Module, torch.optim.Optimizer, Precision]:
+        """The module, optimiser and precision a training step runs with (:meth:`bind`, the constructor)."""
+        assert self.model is not None and self.optimizer is not None and self.prec is not None, \
+            "a training step needs bind() and a precision"
+        return self.model, self.optimizer, self.prec
 
     @torch.no_grad()
     def validate(self, model, data_root, obj_id: int) -> dict | None:
@@ -208,13 +217,14 @@ class PVNetStep(_Step):
         net.encoder.load_torchvision_weights(path)
 
     def step(self, b: dict, epoch: int, index: int) -> tuple[dict, int]:
-        tc, prec = self.tc, self.prec
+        tc = self.tc
+        model, optimizer, prec = self._bound()
         with prec.autocast():
-            out_ = self.model(prec.input(b["img"]))
+            out_ = model(prec.input(b["img"]))
         loss, parts = pvnet_loss({k: v.float() for k, v in out_.items()}, b["mask"], b["vertex"],
                                  tc.loss_beta, tc.loss_norm)
-        self.optimizer.zero_grad(set_to_none=True)
-        backward_step(loss, self.optimizer, self.scaler)
+        optimizer.zero_grad(set_to_none=True)
+        backward_step(loss, optimizer, self.scaler)
         return {"loss": loss.detach(), **{k: v.detach() for k, v in parts.items()}}, 1
 
     def _val_start(self) -> dict:
@@ -260,7 +270,7 @@ class InnovationStep(_Step):
 
     def __init__(self, tc, num_keypoints: int, device: torch.device, prec: Precision | None = None):
         super().__init__(tc, num_keypoints, device, prec)
-        self.pvnet = None              # the frozen PVNet of init: pvnet (prepare)
+        self.pvnet: torch.nn.Module | None = None      # the frozen PVNet of init: pvnet (prepare)
 
     @property
     def updates_per_batch(self) -> int:
@@ -277,6 +287,7 @@ class InnovationStep(_Step):
         if int(pobj["meta"]["num_keypoints"]) != self.num_keypoints:
             raise TrainError(f"{pvnet_ckpt}: PVNet has {pobj['meta']['num_keypoints']} keypoints, the data "
                              f"{self.num_keypoints}")
+        assert self.prec is not None, "training runs under a precision"
         pvnet = self.prec.prepare(model_from_checkpoint(pobj, self.dev))
         for p in pvnet.parameters():
             p.requires_grad_(False)
@@ -287,6 +298,7 @@ class InnovationStep(_Step):
         tc = self.tc
         with torch.no_grad():
             if tc.init == "pvnet":
+                assert self.pvnet is not None, "prepare() loads the PVNet of init: pvnet"
                 X0, _ = pvnet_initial_state(self.pvnet, b["img"], b["mask"], self.prec)
             else:
                 # noise from (seed, epoch, batch) alone: a resumed run draws what an uninterrupted one does
@@ -311,4 +323,4 @@ class InnovationStep(_Step):
 
 
 #: the step of each model kind
-STEPS = {"pvnet": PVNetStep, "innov": InnovationStep}
+STEPS: dict[str, type[PVNetStep] | type[InnovationStep]] = {"pvnet": PVNetStep, "innov": InnovationStep}
