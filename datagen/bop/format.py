@@ -24,7 +24,8 @@ from ..errors import DatagenError
 from .files import atomic_write_text
 
 __all__ = [
-    "BopError", "SCENE_JSON", "SCENE_RECORD", "scene_dir", "rgb_path", "depth_path", "mask_path", "mask_visib_path", "dump_json",
+    "BopError", "SCENE_JSON", "SCENE_RECORD", "scene_dir", "rgb_path", "depth_path", "mask_path", "mask_visib_path",
+    "dump_json",
     "load_json", "write_json_atomic", "gt_entry", "camera_entry", "load_scene_gt", "load_scene_camera",
     "load_scene_gt_info", "load_scene_kpts", "load_models_info", "load_keypoints", "load_camera",
     "ImageRecord", "InstanceRecord", "list_scenes", "iter_scene", "iter_split", "load_split",

@@ -18,8 +18,8 @@ from pathlib import Path
 from .format import SCENE_JSON, SCENE_RECORD
 from .runlock import GenerationError
 
-__all__ = ["Folder", "SCENE", "SPLIT", "MODELS", "COLLISION", "IMAGE_FOLDERS", "remove_datagen_entries", "has_datagen_files",
-           "remove_temporary_files", "linked_folders", "linked_folder_error", "refuse_linked_folder"]
+__all__ = ["Folder", "SCENE", "SPLIT", "MODELS", "COLLISION", "IMAGE_FOLDERS", "remove_datagen_entries",
+           "has_datagen_files", "remove_temporary_files", "linked_folders", "linked_folder_error", "refuse_linked_folder"]
 
 _ID = r"\d{6}"
 _UNIQUE = re.compile(r"(.+)\.[A-Za-z0-9_]{8}")        # NAME.XXXXXXXX (tempfile.mkstemp), less its ".tmp"

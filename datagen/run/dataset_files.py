@@ -166,7 +166,8 @@ def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool
     or ``resume`` with the same config and inputs (a dataset made before a split existed, such as the val
     split, resumes with any section of that split: the split is made; one made before a key of
     :data:`ADDED_KEYS` existed, such as ``test.kind``, resumes with it at its default; one made before input
-    digests were stored resumes with a warning). ``inputs``: :func:`datagen.run.inputs.input_digests` of ``cfg`` (computed when None)."""
+    digests were stored resumes with a warning). ``inputs``: :func:`datagen.run.inputs.input_digests` of
+    ``cfg`` (computed when None)."""
     out = Path(out)
     if resume and overwrite:
         raise GenerationError("--resume and --overwrite exclude each other: --resume continues the dataset in "
