@@ -109,7 +109,9 @@ def physics_bench(cfg, args, tmp: Path, obj: int) -> None:
     print(f"physics split ({args.views} views a scene, {len(cfg.objects)} objects, "
           f"{cfg.train_physics.placement}): {best_p:.1f} images/s, best of {args.repeat} "
           f"({', '.join(f'{v:.1f}' for v in phys)}); all files written")
-    print(f"ratio physics / rendered: {best_p / best_r:.2f} (target >= 0.5)")
+    pairs = [p / r for p, r in zip(phys, rendered)]
+    print(f"ratio physics / rendered: {best_p / best_r:.2f} best against best (target >= 0.5); run by run "
+          f"(interleaved, the same load): {', '.join(f'{v:.2f}' for v in pairs)}, median {np.median(pairs):.2f}")
     print(f"share of the workers' time making the scenes (physics, checks, retries): "
           f"{', '.join(f'{100 * v:.1f}%' for v in share)}; attempts a scene: mean {np.mean(attempts):.2f}, "
           f"max {max(attempts)} ({len(attempts)} scenes)")
