@@ -295,8 +295,7 @@ _NOT_KEYS = {"base_dir"}
 # ----------------------------------------------------------------------------------------------- loading
 
 
-# split pending: physics split in flight
-def _check(value: Any, tp: Any, key: str, where: str) -> Any:  # noqa: C901
+def _check(value: Any, tp: Any, key: str, where: str) -> Any:
     origin = typing.get_origin(tp)
     if origin is Literal:                 # a choice: one of the listed values
         choices = typing.get_args(tp)
@@ -321,23 +320,15 @@ def _check(value: Any, tp: Any, key: str, where: str) -> Any:  # noqa: C901
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{where}: key '{key}' must be an integer, got {value!r}")
         return value
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: key '{key}' must be true or false, got {value!r}")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: key '{key}' must be a string, got {value!r}")
-        return value
-    if tp is list:
-        if not isinstance(value, list):
-            raise ConfigError(f"{where}: key '{key}' must be a list, got {value!r}")
-        return value
-    if tp is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where}: key '{key}' must be a mapping, got {value!r}")
+    if tp in _PLAIN_TYPES:
+        if not isinstance(value, tp):
+            raise ConfigError(f"{where}: key '{key}' must be {_PLAIN_TYPES[tp]}, got {value!r}")
         return value
     return value
+
+
+#: the types a value is checked against with isinstance alone, and how a message names them
+_PLAIN_TYPES = {bool: "true or false", str: "a string", list: "a list", dict: "a mapping"}
 
 
 def from_dict(cls: type, data: dict, where: str = "<config>", prefix: str = ""):
