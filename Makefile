@@ -14,6 +14,7 @@ test: setup
 
 lint: setup
 	$(BIN)/ruff check datagen innovcnn tests bench scripts
+	$(BIN)/mypy datagen innovcnn
 
 bench: setup
 	$(BIN)/python bench/generate_throughput.py

@@ -295,10 +295,11 @@ def iter_scene(scene: str | Path, split: str | None = None):
         insts = []
         for j, g in enumerate(gt[im_id]):
             k2 = kp.get(im_id, [None] * (j + 1))
+            kj = k2[j] if j < len(k2) else None
             insts.append(InstanceRecord(
                 inst=j, obj_id=g["obj_id"], R_m2c=g["cam_R_m2c"], t_m2c=g["cam_t_m2c"],
                 mask=mask_path(scene, im_id, j), mask_visib=mask_visib_path(scene, im_id, j),
-                kpts_2d=k2[j]["kpts_2d"] if j < len(k2) and k2[j] is not None else None,
+                kpts_2d=kj["kpts_2d"] if kj is not None else None,
                 info=(info.get(im_id) or [{}] * (j + 1))[j] if j < len(info.get(im_id, [])) else {}))
         yield ImageRecord(split=split, scene_id=int(scene.name), im_id=im_id,
                           rgb=_find_rgb(scene, im_id), depth=depth_path(scene, im_id),

@@ -87,7 +87,7 @@ class SceneCheck:
     """What :func:`check_scene` found: ``scene_problems`` (the scene's JSON files), ``images`` {im_id: [problem
     text, ...]} for damaged images, ``n_images`` (images listed in scene_gt.json, None when unreadable)."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.scene_problems: list[str] = []
         self.images: dict[int, list[str]] = {}
         self.n_images: int | None = None

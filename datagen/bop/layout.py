@@ -151,7 +151,7 @@ def linked_folders(folder: Path, layout: Folder) -> list[Path]:
     """The entries at the names of ``layout``'s folders, at any depth under ``folder``, that are symbolic
     links (files are not looked at: datagen replaces a linked file, it never writes through it). One directory
     listing per datagen folder: a scene costs one."""
-    found = []
+    found: list[Path] = []
     try:
         with os.scandir(folder) as it:
             entries = sorted(it, key=lambda e: e.name)

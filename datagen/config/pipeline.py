@@ -73,7 +73,7 @@ def _number(v) -> bool:
 
 
 def check_range(value, key: str, lo: float = -math.inf, hi: float = math.inf, strict_lo: bool = False,
-                integer: bool = False, where: str | None = None, error: type = None) -> tuple[float, float]:
+                integer: bool = False, where: str | None = None, error: type | None = None) -> tuple[float, float]:
     """``value`` as a (min, max) pair of floats after checking it is a list of two finite numbers with
     lo <= min (lo < min with ``strict_lo``) <= max <= hi, whole numbers with ``integer``; otherwise raises
     ``error`` (default :class:`ConfigError`) naming ``key`` (and the file ``where``). The one range check of
@@ -288,7 +288,7 @@ class PipelineConfig:
     base_dir: str = "."                # folder of the pipeline file (not a YAML key)
 
 
-_LIST_ITEM_TYPES = {(PipelineConfig, "objects"): ObjectConfig}
+_LIST_ITEM_TYPES: dict[tuple[type, str], type] = {(PipelineConfig, "objects"): ObjectConfig}
 _NOT_KEYS = {"base_dir"}
 
 
@@ -308,7 +308,7 @@ def _check(value: Any, tp: Any, key: str, where: str) -> Any:
             return None
         inner = [a for a in args if a is not type(None)]
         return _check(value, inner[0], key, where)
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: key '{key}' must be a mapping, got {type(value).__name__}")
         return from_dict(tp, value, where, prefix=key + ".")
@@ -464,6 +464,14 @@ def content_settings(settings: dict) -> dict:
     """The settings of a resolved config (:func:`to_dict`) that decide the dataset's content, as {dotted key:
     leaf value}: all but the output-neutral keys. What the context cache keys on and resume compares."""
     return {k: v for k, v in flatten(settings).items() if not output_neutral(k)}
+
+
+@typing.overload
+def resolve_path(cfg: PipelineConfig, p: str) -> Path: ...
+@typing.overload
+def resolve_path(cfg: PipelineConfig, p: None) -> None: ...
+@typing.overload
+def resolve_path(cfg: PipelineConfig, p: str | None) -> Path | None: ...
 
 
 def resolve_path(cfg: PipelineConfig, p: str | None) -> Path | None:

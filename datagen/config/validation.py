@@ -245,7 +245,7 @@ def check_plan_size(cfg: PipelineConfig, where: str = "<config>") -> None:
     total = sum(shards.values())
     if total <= MAX_SHARDS:
         return
-    key = max(shards, key=shards.get)
+    key = max(shards, key=lambda k: shards[k])
     split = SPLITS[key.removesuffix(".count")]
     count = split.count(cfg)
     per_object = f" x {len(cfg.objects)} objects" if split.per_object and len(cfg.objects) > 1 else ""

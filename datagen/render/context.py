@@ -107,9 +107,9 @@ class GenContext:
     kpts_3d: dict                                  # {obj_id: (K, 3) mm}
     hull: dict                                     # {obj_id: (M, 3) mm} convex-hull vertices (for bbox_obj)
     samplers: dict                                 # {obj_id: pose sampler}
-    backgrounds: object                            # training background source
-    test_backgrounds: object                       # background source of the test split
-    val_backgrounds: object = None                 # of the val split (val_background_source); None: test's
+    backgrounds: bgmod.Backgrounds                 # training background source
+    test_backgrounds: bgmod.Backgrounds            # background source of the test split
+    val_backgrounds: bgmod.Backgrounds | None = None   # of the val split (val_background_source); None: test's
     cache: dict = field(default_factory=dict)      # per-process caches of later stages (e.g. fusion pool)
     _renderer: object = field(default=None, repr=False)
 

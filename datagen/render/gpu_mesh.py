@@ -7,6 +7,7 @@ uint32 indices, and its colour as a texture, linear vertex colours or a base col
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -59,7 +60,7 @@ def object_data(pyrender, obj_id: int, mesh) -> ObjectData:
         raise RendererError(f"add_object({obj_id}): the mesh has non-finite vertices")
     texcoord = color = texture = None
     base_color = np.full(3, 0.7)
-    visual = mesh.visual
+    visual: Any = mesh.visual                     # trimesh's ColorVisuals or TextureVisuals (or None)
     if getattr(visual, "kind", None) == "texture":
         mat = getattr(visual, "material", None)
         image = getattr(mat, "baseColorTexture", None)
@@ -74,7 +75,7 @@ def object_data(pyrender, obj_id: int, mesh) -> ObjectData:
             texcoord = np.asarray(visual.uv, dtype=np.float32)
             base_color = np.ones(3)
     if texture is None:
-        vc = None
+        vc: Any = None
         if "color" in getattr(mesh, "vertex_attributes", {}):          # OBJ 'v x y z r g b' with UVs
             vc = mesh.vertex_attributes["color"]
         elif getattr(visual, "kind", None) == "vertex":

@@ -33,7 +33,7 @@ from ..geometry import bbox_obj, project_points
 from ..models.mesh import load_mesh
 from ..scene import physics
 from ..scene.distractors import mesh_files
-from ..scene.physics_scene import Distractor, check_bin, sample_camera, simulate_scene, view_cone_deg
+from ..scene.physics_scene import Distractor, PhysicsScene, check_bin, sample_camera, simulate_scene, view_cone_deg
 from .context import GenContext
 from .lighting import sample_lighting, sample_material
 
@@ -80,7 +80,9 @@ def walls_mesh(bin_mm: tuple, texture: np.ndarray, tile_mm: float, thickness: fl
     simulator's walls), ``bin_mm[2]`` high, ``thickness`` thick outward; every face textured with ``texture``
     (a planar map, ``tile_mm`` per repeat) and shaded flat."""
     sx, sy, hgt = bin_mm
-    verts, faces, uvs = [], [], []
+    verts: list[np.ndarray] = []
+    faces: list[np.ndarray] = []
+    uvs: list[np.ndarray] = []
     for ax, sign in ((0, 1), (0, -1), (1, 1), (1, -1)):
         if ax == 0:
             ext = np.array([thickness, sy + 2 * thickness, hgt])
@@ -125,7 +127,8 @@ def distractor_meshes(distractors: list, poses: list) -> list:
     (procedural shapes) merged into one mesh, one draw instead of one each (a draw costs milliseconds on a
     CPU); each textured one on its own. Normals stay as each mesh has its vertices (smooth where shared, hard
     where split)."""
-    merged, out = [], []
+    merged: list[trimesh.Trimesh] = []
+    out: list[trimesh.Trimesh] = []
     for d, (R, t) in zip(distractors, poses):
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, t
@@ -133,7 +136,7 @@ def distractor_meshes(distractors: list, poses: list) -> list:
         mesh.apply_transform(T)
         (merged if getattr(mesh.visual, "kind", None) == "vertex" else out).append(mesh)
     if merged:
-        one = trimesh.util.concatenate(merged)
+        one: trimesh.Trimesh = trimesh.util.concatenate(merged)   # type: ignore[assignment]  # Trimesh in, Trimesh out
         one.metadata["weld_normals"] = False
         out.insert(0, one)
     return out
@@ -200,9 +203,9 @@ class _State:
         self.bodies = _object_bodies(ctx, root)
         self.folder = _folder_distractors(ctx.cfg, root)
         self.cone = view_cone_deg(ctx.K, ctx.cfg.camera.width, ctx.cfg.camera.height)
-        self.key = None
-        self.scene = None
-        self.materials = None
+        self.key: tuple[str, int] | None = None
+        self.scene: PhysicsScene | None = None
+        self.materials: list[dict] | None = None
         self.clutter: list = []                         # the scene's distractors to render, world coordinates
 
 
@@ -236,10 +239,12 @@ def _upload(ctx: GenContext, st: _State):
     tag = (st.token, st.key)
     if getattr(rend, "_datagen_scenery", None) != tag:
         scene, p = st.scene, ctx.cfg.train_physics
+        if scene is None:
+            raise RuntimeError("the renderer's scenery is uploaded before a scene is made")
         tile = 2.0 * p.area_mm
         half = max(1500.0, 2.0 * float(p.camera.distance_mm[1]))
         rend.add_object(PLANE_ID, plane_mesh(scene.plane_texture, half, tile))
-        if scene.bin_mm is not None:
+        if scene.bin_mm is not None and scene.wall_texture is not None:
             rend.add_object(WALLS_ID, walls_mesh(scene.bin_mm, scene.wall_texture, tile))
         for k, mesh in enumerate(st.clutter):
             rend.add_object(DISTRACTOR_ID - k, mesh)

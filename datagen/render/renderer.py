@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -139,7 +140,7 @@ class Renderer:
         self._light_nodes: list = []
         self._visible: set = set()
         self._frames = 0
-        self._gl = None
+        self._gl: Any = None
         self._ctx.make_current()
         self._new_gl()
         self._ctx.renderers.add(self)

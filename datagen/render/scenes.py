@@ -48,11 +48,16 @@ def blend_over(fg: np.ndarray, mask: np.ndarray, bg: np.ndarray, sigma_px: float
     return out
 
 
-def _render_instances(ctx: GenContext, rng: np.random.Generator, poses: list) -> render.RenderOutput:
+def _render_instances(ctx: GenContext, rng: np.random.Generator,
+                      poses: list) -> tuple[np.ndarray, render.RenderOutput]:
+    """The colour image (H, W, 3) uint8 and the rendered frame of ``poses``, randomly lit."""
     cfg = ctx.cfg.render
     lighting = sample_lighting(rng, cfg.lighting, poses[0][2])
     materials = [sample_material(rng, cfg.material) for _ in poses]
-    return ctx.renderer.render(poses, ctx.K, lighting=lighting, materials=materials)
+    out = ctx.renderer.render(poses, ctx.K, lighting=lighting, materials=materials)
+    if out.color is None:
+        raise render.RendererError("the renderer returned no colour image")
+    return out.color, out
 
 
 def _instances(ctx: GenContext, poses: list, out: render.RenderOutput) -> list:
@@ -68,9 +73,9 @@ def rendered_frame(ctx: GenContext, rng: np.random.Generator, obj_id: int) -> Fr
     """One object at a sampled pose, randomly lit, over a random training background."""
     R, t = ctx.samplers[obj_id].sample(rng)
     poses = [(obj_id, R, t)]
-    out = _render_instances(ctx, rng, poses)
+    color, out = _render_instances(ctx, rng, poses)
     bg = ctx.backgrounds.sample(rng)
-    rgb = blend_over(out.color, out.masks[0], bg, ctx.cfg.render.edge_blend_px, in_place=True)
+    rgb = blend_over(color, out.masks[0], bg, ctx.cfg.render.edge_blend_px, in_place=True)
     return Frame(rgb=rgb, K=ctx.K.copy(), instances=_instances(ctx, poses, out), depth=out.depth)
 
 
@@ -80,17 +85,17 @@ def _radius(ctx: GenContext, oid: int) -> float:
 
 def _multi_object_frame(ctx: GenContext, rng: np.random.Generator, backgrounds, max_tries: int) -> Frame:
     oids = sorted(ctx.meshes)
-    poses = []
+    poses: list[tuple[int, np.ndarray, np.ndarray]] = []
     for oid in oids:
         for _ in range(max_tries):
             R, t = ctx.samplers[oid].sample(rng)
             if all(np.linalg.norm(t - t2) > _radius(ctx, oid) + _radius(ctx, o2) for o2, _, t2 in poses):
                 break
         poses.append((oid, R, t))
-    out = _render_instances(ctx, rng, poses)
+    color, out = _render_instances(ctx, rng, poses)
     bg = backgrounds.sample(rng)
-    union = out.masks.any(axis=0)
-    rgb = blend_over(out.color, union, bg, ctx.cfg.render.edge_blend_px, in_place=True)
+    union = np.asarray(out.masks.any(axis=0))
+    rgb = blend_over(color, union, bg, ctx.cfg.render.edge_blend_px, in_place=True)
     return Frame(rgb=rgb, K=ctx.K.copy(), instances=_instances(ctx, poses, out), depth=out.depth)
 
 

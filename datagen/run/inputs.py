@@ -68,10 +68,11 @@ def input_digests(cfg: PipelineConfig) -> dict[str, str]:
         for f in (mesh_files(folder) if folder.is_dir() else []):
             out[f"train_physics.distractors.source {f}"] = _file_digest(f)
     if cfg.train_fuse.count and not cfg.train_fuse.reads_dataset:
-        src = resolve_path(cfg, cfg.train_fuse.source)
-        if src.is_dir():
-            files = sorted((p for p in src.rglob("*") if p.is_file()), key=lambda p: p.relative_to(src).as_posix())
-            out[f"train_fuse.source {src}"] = _listing_digest(src, files)
+        fuse_src = resolve_path(cfg, cfg.train_fuse.source)
+        if fuse_src.is_dir():
+            files = sorted((p for p in fuse_src.rglob("*") if p.is_file()),
+                           key=lambda p: p.relative_to(fuse_src).as_posix())
+            out[f"train_fuse.source {fuse_src}"] = _listing_digest(fuse_src, files)
     return out
 
 

@@ -136,7 +136,7 @@ def disk_full_error(where: Path, exc: BaseException | None = None) -> Generation
                            f"space and run again with --resume")
 
 
-def run_shard(cfg: PipelineConfig, root: str, shard: Shard, threads: int = 0,
+def run_shard(cfg: PipelineConfig, root: str | Path, shard: Shard, threads: int = 0,
               run_id: str | None = None, slot: int | None = None) -> ShardResult:
     """Generate and write one shard (in a worker process).
 

@@ -11,6 +11,7 @@ import logging
 import math
 from collections import OrderedDict
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -77,6 +78,12 @@ def image_size_from_header(data: bytes) -> tuple[int, int] | None:
 
 
 # ------------------------------------------------------------------------------------------------ folder
+
+
+class Backgrounds(Protocol):
+    """A background source: ``sample(rng)`` gives one (H, W, 3) uint8 RGB image at the camera's size."""
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray: ...
 
 
 class FolderBackgrounds:

@@ -263,7 +263,8 @@ class World:
         self._reset()
         static = self._surface(bin_mm, friction)
         side_x, side_y = _bin_xyh(bin_mm)[:2] if bin_mm is not None else (area_mm, area_mm)
-        ids, spheres = [], []
+        ids: list[int] = []
+        spheres: list[tuple[float, float, float, float]] = []
         gap = 5.0                                         # mm between bounding spheres at the start
         for b in bodies:
             r = b.radius

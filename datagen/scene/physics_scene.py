@@ -104,7 +104,10 @@ def _look_at(az: float, el: float, dist: float, look: np.ndarray) -> tuple[np.nd
     return R, -R @ (look + dist * back)
 
 
-def _inside(points_w: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> bool:
+def _inside(points_w: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray | None,
+            size: tuple[int, int] | None) -> bool:
+    if K is None or size is None:
+        raise ValueError("sample_camera: points_w needs K and size")
     pc = points_w @ R.T + t
     uv = pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
     return bool((pc[:, 2] > 0).all() and (uv >= -0.5).all() and (uv[:, 0] <= size[0] - 0.5).all()
@@ -126,7 +129,7 @@ def sample_camera(rng: np.random.Generator, cam: ViewConfig, centroid: np.ndarra
         el = np.radians(rng.uniform(*cam.elevation_deg))
         dist = rng.uniform(*cam.distance_mm)
         u = rng.normal(size=3)
-        look = np.asarray(centroid, np.float64) + u / max(np.linalg.norm(u), 1e-12) * cam.lookat_jitter_mm \
+        look = np.asarray(centroid, np.float64) + u / max(float(np.linalg.norm(u)), 1e-12) * cam.lookat_jitter_mm \
             * rng.uniform() ** (1.0 / 3.0)
         R, t = _look_at(az, el, dist, look)
         if points_w is None or _inside(points_w, R, t, K, size):

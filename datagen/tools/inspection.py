@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -79,7 +80,7 @@ def _expected(root: Path, problems: list) -> dict | None:
         return None
     cfg = meta["config"]
     try:
-        exp = {"objects": sorted(int(o["id"]) for o in cfg.get("objects") or [])}
+        exp: dict[str, Any] = {"objects": sorted(int(o["id"]) for o in cfg.get("objects") or [])}
         for split in SPLITS:
             exp[split] = int((cfg.get(split) or {}).get("count", 0))
         exp["physics_splits"] = [n for n, s in SPLITS.items()
@@ -91,7 +92,10 @@ def _expected(root: Path, problems: list) -> dict | None:
 
 
 def _split_stats(recs: list, W: int, H: int) -> dict:
-    az, el, vis, inside, total_k = [], [], [], 0, 0
+    az: list[float] = []
+    el: list[float] = []
+    vis_list: list[float] = []
+    inside, total_k = 0, 0
     per_obj: dict[int, int] = {}
     for r in recs:
         for inst in r.instances:
@@ -100,13 +104,13 @@ def _split_stats(recs: list, W: int, H: int) -> dict:
             az.append(np.degrees(np.arctan2(c[1], c[0])))
             el.append(np.degrees(np.arcsin(np.clip(c[2] / max(np.linalg.norm(c), 1e-12), -1, 1))))
             if "visib_fract" in inst.info:
-                vis.append(inst.info["visib_fract"])
+                vis_list.append(inst.info["visib_fract"])
             if inst.kpts_2d is not None:
                 k = inst.kpts_2d
                 inside += int(((k[:, 0] >= -0.5) & (k[:, 0] < W - 0.5) & (k[:, 1] >= -0.5) &
                                (k[:, 1] < H - 0.5)).sum())
                 total_k += len(k)
-    vis = np.asarray(vis, np.float64)
+    vis = np.asarray(vis_list, np.float64)
     return {
         "images": len(recs), "instances": int(sum(per_obj.values())),
         "instances_per_object": {str(k): v for k, v in sorted(per_obj.items())},
