@@ -11,6 +11,7 @@ from .pipeline import (
     MAX_IMAGE_SIDE,
     ConfigError,
     FuseConfig,
+    GenerateConfig,
     PhysicsConfig,
     PipelineConfig,
     PoseConfig,
@@ -106,39 +107,18 @@ def check_physics_config(p: PhysicsConfig, where: str = "<config>") -> None:
     positive("camera.lookat_jitter_mm", c.lookat_jitter_mm, allow_zero=True)
 
 
-# split pending: physics split in flight
-def validate(cfg: PipelineConfig, where: str = "<config>") -> None:  # noqa: C901
-    """Value checks beyond types: counts, ranges, enumerations."""
+def validate(cfg: PipelineConfig, where: str = "<config>") -> None:
+    """Value checks beyond types: counts, ranges, enumerations (in this order: the first failing check raises)."""
     if not cfg.objects:
         raise ConfigError(f"{where}: 'objects' must list at least one object")
     check_fuse_config(cfg.train_fuse, where)
     check_physics_config(cfg.train_physics, where)
-    ids = [o.id for o in cfg.objects]
-    if len(set(ids)) != len(ids):
-        raise ConfigError(f"{where}: duplicate object id in 'objects': {ids}")
-    if cfg.seed < 0:
-        raise ConfigError(f"{where}: 'seed' must be an integer >= 0, got {cfg.seed}")
-    for i, o in enumerate(cfg.objects):
-        if o.id < 1:
-            raise ConfigError(f"{where}: 'objects[{i}].id' must be >= 1, got {o.id}")
-        if o.units not in (None, "mm", "m"):
-            raise ConfigError(f"{where}: 'objects[{i}].units' must be 'mm' or 'm', got {o.units!r}")
-    for key, n in (*((s.count_key, s.count(cfg)) for s in SPLITS.values()),
-                   ("backgrounds.procedural_pool", cfg.backgrounds.procedural_pool)):
-        if n < 0:
-            raise ConfigError(f"{where}: '{key}' must be >= 0, got {n}")
-    for key, n in (("camera.width", cfg.camera.width), ("camera.height", cfg.camera.height)):
-        if not 1 <= n <= MAX_IMAGE_SIDE:
-            raise ConfigError(f"{where}: '{key}' must be in [1, {MAX_IMAGE_SIDE}] pixels, got {n}")
-    _check_K(cfg.camera.K, where)
+    _check_objects_and_seed(cfg, where)
+    _check_counts(cfg, where)
+    _check_camera(cfg, where)
     if cfg.keypoints.num_fps < 1:
         raise ConfigError(f"{where}: 'keypoints.num_fps' must be >= 1")
-    if cfg.generate.workers < 1:
-        raise ConfigError(f"{where}: 'generate.workers' must be >= 1, got {cfg.generate.workers}")
-    if cfg.generate.shard_size < 1 or cfg.generate.scene_size < 1:
-        raise ConfigError(f"{where}: 'generate.shard_size' and 'generate.scene_size' must be >= 1")
-    if cfg.generate.scene_size % cfg.generate.shard_size:
-        raise ConfigError(f"{where}: 'generate.scene_size' must be a multiple of 'generate.shard_size'")
+    _check_generate_sizes(cfg.generate, where)
     if cfg.render.platform not in (None, "egl", "osmesa"):
         raise ConfigError(f"{where}: 'render.platform' must be 'egl' or 'osmesa', got {cfg.render.platform!r}")
     if cfg.poses.sampler == "scene_gt" and not cfg.poses.scene_gt:
@@ -149,6 +129,51 @@ def validate(cfg: PipelineConfig, where: str = "<config>") -> None:  # noqa: C90
     _check_render(cfg.render, where)
     _check_scene_numbering(cfg, where)
     check_plan_size(cfg, where)
+    _check_fuse_source(cfg, where)
+
+
+def _check_objects_and_seed(cfg: PipelineConfig, where: str) -> None:
+    """Unique object ids, then the seed, then each object's id and units."""
+    ids = [o.id for o in cfg.objects]
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"{where}: duplicate object id in 'objects': {ids}")
+    if cfg.seed < 0:
+        raise ConfigError(f"{where}: 'seed' must be an integer >= 0, got {cfg.seed}")
+    for i, o in enumerate(cfg.objects):
+        if o.id < 1:
+            raise ConfigError(f"{where}: 'objects[{i}].id' must be >= 1, got {o.id}")
+        if o.units not in (None, "mm", "m"):
+            raise ConfigError(f"{where}: 'objects[{i}].units' must be 'mm' or 'm', got {o.units!r}")
+
+
+def _check_counts(cfg: PipelineConfig, where: str) -> None:
+    """Every split's image count and the procedural background pool are >= 0."""
+    for key, n in (*((s.count_key, s.count(cfg)) for s in SPLITS.values()),
+                   ("backgrounds.procedural_pool", cfg.backgrounds.procedural_pool)):
+        if n < 0:
+            raise ConfigError(f"{where}: '{key}' must be >= 0, got {n}")
+
+
+def _check_camera(cfg: PipelineConfig, where: str) -> None:
+    """The image size (width, then height), then the camera matrix."""
+    for key, n in (("camera.width", cfg.camera.width), ("camera.height", cfg.camera.height)):
+        if not 1 <= n <= MAX_IMAGE_SIDE:
+            raise ConfigError(f"{where}: '{key}' must be in [1, {MAX_IMAGE_SIDE}] pixels, got {n}")
+    _check_K(cfg.camera.K, where)
+
+
+def _check_generate_sizes(g: GenerateConfig, where: str) -> None:
+    """The worker count, the shard and scene sizes, and that scenes hold whole shards."""
+    if g.workers < 1:
+        raise ConfigError(f"{where}: 'generate.workers' must be >= 1, got {g.workers}")
+    if g.shard_size < 1 or g.scene_size < 1:
+        raise ConfigError(f"{where}: 'generate.shard_size' and 'generate.scene_size' must be >= 1")
+    if g.scene_size % g.shard_size:
+        raise ConfigError(f"{where}: 'generate.scene_size' must be a multiple of 'generate.shard_size'")
+
+
+def _check_fuse_source(cfg: PipelineConfig, where: str) -> None:
+    """Fused images cut out of the rendered split need some rendered images."""
     if cfg.train_fuse.count > 0 and cfg.train_fuse.reads_dataset and cfg.train_render.count == 0:
         raise ConfigError(f"{where}: 'train_fuse.count' is {cfg.train_fuse.count} but 'train_render.count' is 0: "
                           f"fused images are cut out of the rendered split (train_fuse.source: train_render); "

@@ -25,7 +25,7 @@ import numpy as np
 from ..bop import format as bop
 from ..bop.files import atomic_write_bytes
 from ..bop.integrity import check_scene
-from ..config.splits import PHYSICS, SPLITS
+from ..config.splits import PHYSICS, SPLITS, Split
 from ..errors import DatagenError
 from ..geometry import project_points
 from ..scene.backgrounds import image_size
@@ -123,8 +123,7 @@ def _split_stats(recs: list, W: int, H: int) -> dict:
     }
 
 
-# split pending: physics split in flight
-def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: int = 16, seed: int = 0,  # noqa: C901, PLR0915
+def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: int = 16, seed: int = 0,
                     verify: bool = False) -> dict:
     """Summarise a dataset, check it against its ``dataset.yaml`` and for damaged files (``verify``: decode
     every file), and write a contact sheet PNG of ``samples`` intact images (default ``root/inspect.png``;
@@ -134,86 +133,18 @@ def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: 
     problems: list[str] = []
     expected = _expected(root, problems)
     ours = (root / "dataset.yaml").exists()
-    info_file = root / "models" / "models_info.json"
-    if not info_file.is_file() and not ours:
-        raise InspectError(f"{root}: not a dataset (no models/models_info.json)")
-    info, kpts = {}, {}
-    if info_file.is_file():
-        try:
-            info = bop.load_models_info(info_file)
-        except bop.BopError as exc:
-            problems.append(str(exc))
-    else:
-        problems.append(f"{info_file.relative_to(root)}: missing")
-    kp_file = root / "keypoints.json"
-    if kp_file.is_file():
-        try:
-            kpts = bop.load_keypoints(kp_file)
-        except bop.BopError as exc:
-            problems.append(str(exc))
-    elif ours:
-        problems.append("keypoints.json: missing")
-    size = None
-    try:
-        c = bop.load_camera(root / "camera.json")
-        size = (c["width"], c["height"])
-    except bop.BopError as exc:
-        if ours:
-            problems.append(str(exc))
-    for oid in (expected or {}).get("objects", []):
-        if not (root / "models" / f"obj_{oid:06d}.ply").is_file():
-            problems.append(f"models/obj_{oid:06d}.ply: missing (object {oid} of dataset.yaml)")
-        if info and oid not in info:
-            problems.append(f"models/models_info.json: no entry for object {oid} of dataset.yaml")
-        if kpts and oid not in kpts:
-            problems.append(f"keypoints.json: no entry for object {oid} of dataset.yaml")
+    info = _load_info(root, ours, problems)
+    kpts = _load_kpts(root, ours, problems)
+    size = _camera_size(root, ours, problems)
+    _check_expected_objects(root, expected, info, kpts, problems)
 
     report: dict = {"dataset": str(root), "objects": sorted(info), "expected": expected, "verified": bool(verify),
                     "splits": {}}
-    all_records = []
+    all_records: list = []
     for split, spec in SPLITS.items():
-        want = (expected or {}).get(split, 0)
-        split_dir = root / split
-        if not split_dir.is_dir():
-            if want:
-                problems.append(f"{split}: split missing (dataset.yaml asks for {want} images"
-                                f"{' per object' if spec.per_object else ''})")
-            continue
-        for tmp in sorted(split_dir.glob(".*.tmp")):
-            if tmp.is_dir():
-                problems.append(f"{split}/{tmp.name}: unfinished scene (an interrupted run: datagen generate "
-                                f"--resume finishes it)")
-        recs = []
-        for scene in bop.list_scenes(split_dir):
-            chk = check_scene(scene, depth=spec.depth, decode=verify, size=size, root=root,
-                              record=split in (expected or {}).get("physics_splits", ())) if ours or verify else None
-            if chk is not None:
-                problems += chk.problems()
-                if chk.scene_problems:
-                    continue
-            try:
-                scene_recs = list(bop.iter_scene(scene, split))
-            except (bop.BopError, KeyError, TypeError, ValueError) as exc:
-                problems.append(f"{scene.relative_to(root)}: unreadable annotations ({exc})")
-                continue
-            damaged = set(chk.images) if chk is not None else set()
-            recs += scene_recs
-            all_records += [r for r in scene_recs if r.im_id not in damaged]
-        if expected is not None:
-            if spec.per_object:
-                per_obj: dict[int, int] = {}
-                for r in recs:
-                    for inst in r.instances:
-                        per_obj[inst.obj_id] = per_obj.get(inst.obj_id, 0) + 1
-                for oid in expected["objects"]:
-                    if per_obj.get(oid, 0) != want:
-                        problems.append(f"{split}: object {oid} has {per_obj.get(oid, 0)} of {want} images")
-            elif len(recs) != want:
-                problems.append(f"{split}: {len(recs)} of {want} images")
-        if not recs:
-            continue
-        W, H = size or _image_size(recs[0])
-        report["splits"][split] = _split_stats(recs, W, H)
+        stats = _inspect_split(root, split, spec, expected, size, ours, verify, problems, all_records)
+        if stats is not None:
+            report["splits"][split] = stats
     if not all_records and not ours:
         raise InspectError(f"{root}: no images in any of {', '.join(SPLITS)}")
     report["problems"] = problems
@@ -223,6 +154,128 @@ def inspect_dataset(root: str | Path, sheet: str | Path | None = None, samples: 
         write_contact_sheet(all_records, info, kpts, sheet, samples, seed)
         report["contact_sheet"] = str(sheet)
     return report
+
+
+def _load_info(root: Path, ours: bool, problems: list) -> dict:
+    """models/models_info.json ({} and a problem when missing or unreadable); InspectError when it is missing
+    from a folder without dataset.yaml."""
+    info_file = root / "models" / "models_info.json"
+    if not info_file.is_file() and not ours:
+        raise InspectError(f"{root}: not a dataset (no models/models_info.json)")
+    info: dict = {}
+    if info_file.is_file():
+        try:
+            info = bop.load_models_info(info_file)
+        except bop.BopError as exc:
+            problems.append(str(exc))
+    else:
+        problems.append(f"{info_file.relative_to(root)}: missing")
+    return info
+
+
+def _load_kpts(root: Path, ours: bool, problems: list) -> dict:
+    """keypoints.json ({} and a problem when unreadable, or missing from a dataset with dataset.yaml)."""
+    kpts: dict = {}
+    kp_file = root / "keypoints.json"
+    if kp_file.is_file():
+        try:
+            kpts = bop.load_keypoints(kp_file)
+        except bop.BopError as exc:
+            problems.append(str(exc))
+    elif ours:
+        problems.append("keypoints.json: missing")
+    return kpts
+
+
+def _camera_size(root: Path, ours: bool, problems: list) -> tuple[int, int] | None:
+    """(width, height) from camera.json; None without it (a problem only in a dataset with dataset.yaml)."""
+    try:
+        c = bop.load_camera(root / "camera.json")
+        return (c["width"], c["height"])
+    except bop.BopError as exc:
+        if ours:
+            problems.append(str(exc))
+    return None
+
+
+def _check_expected_objects(root: Path, expected: dict | None, info: dict, kpts: dict, problems: list) -> None:
+    """Every object of dataset.yaml has its model, its models_info entry and its keypoints."""
+    for oid in (expected or {}).get("objects", []):
+        if not (root / "models" / f"obj_{oid:06d}.ply").is_file():
+            problems.append(f"models/obj_{oid:06d}.ply: missing (object {oid} of dataset.yaml)")
+        if info and oid not in info:
+            problems.append(f"models/models_info.json: no entry for object {oid} of dataset.yaml")
+        if kpts and oid not in kpts:
+            problems.append(f"keypoints.json: no entry for object {oid} of dataset.yaml")
+
+
+def _inspect_split(root: Path, split: str, spec: Split, expected: dict | None, size: tuple[int, int] | None,
+                   ours: bool, verify: bool, problems: list, all_records: list) -> dict | None:
+    """One split: its unfinished scenes, each scene's damage and annotations, its image count against
+    dataset.yaml. Adds its intact images to ``all_records``; returns its stats (None when it has no images)."""
+    want = (expected or {}).get(split, 0)
+    split_dir = root / split
+    if not split_dir.is_dir():
+        if want:
+            problems.append(f"{split}: split missing (dataset.yaml asks for {want} images"
+                            f"{' per object' if spec.per_object else ''})")
+        return None
+    _check_unfinished_scenes(split_dir, split, problems)
+    recs = _read_split_scenes(root, split, spec, split_dir, expected, size, ours, verify, problems, all_records)
+    if expected is not None:
+        _check_split_count(split, spec, recs, expected, want, problems)
+    if not recs:
+        return None
+    W, H = size or _image_size(recs[0])
+    return _split_stats(recs, W, H)
+
+
+def _check_unfinished_scenes(split_dir: Path, split: str, problems: list) -> None:
+    """A problem for each temporary (unfinished) scene folder of the split."""
+    for tmp in sorted(split_dir.glob(".*.tmp")):
+        if tmp.is_dir():
+            problems.append(f"{split}/{tmp.name}: unfinished scene (an interrupted run: datagen generate "
+                            f"--resume finishes it)")
+
+
+def _read_split_scenes(root: Path, split: str, spec: Split, split_dir: Path, expected: dict | None,
+                       size: tuple[int, int] | None, ours: bool, verify: bool, problems: list,
+                       all_records: list) -> list:
+    """The image records of the split's finished scenes (those whose JSON files are whole and readable), each
+    scene checked for damage (a dataset with dataset.yaml, or ``verify``); its undamaged images are added to
+    ``all_records``."""
+    recs: list = []
+    for scene in bop.list_scenes(split_dir):
+        chk = check_scene(scene, depth=spec.depth, decode=verify, size=size, root=root,
+                          record=split in (expected or {}).get("physics_splits", ())) if ours or verify else None
+        if chk is not None:
+            problems += chk.problems()
+            if chk.scene_problems:
+                continue
+        try:
+            scene_recs = list(bop.iter_scene(scene, split))
+        except (bop.BopError, KeyError, TypeError, ValueError) as exc:
+            problems.append(f"{scene.relative_to(root)}: unreadable annotations ({exc})")
+            continue
+        damaged = set(chk.images) if chk is not None else set()
+        recs += scene_recs
+        all_records += [r for r in scene_recs if r.im_id not in damaged]
+    return recs
+
+
+def _check_split_count(split: str, spec: Split, recs: list, expected: dict, want: int, problems: list) -> None:
+    """The split holds the images dataset.yaml asks for: ``want`` of each object in a per-object split, ``want``
+    in all in the others."""
+    if spec.per_object:
+        per_obj: dict[int, int] = {}
+        for r in recs:
+            for inst in r.instances:
+                per_obj[inst.obj_id] = per_obj.get(inst.obj_id, 0) + 1
+        for oid in expected["objects"]:
+            if per_obj.get(oid, 0) != want:
+                problems.append(f"{split}: object {oid} has {per_obj.get(oid, 0)} of {want} images")
+    elif len(recs) != want:
+        problems.append(f"{split}: {len(recs)} of {want} images")
 
 
 def _image_size(rec: bop.ImageRecord) -> tuple[int, int]:
