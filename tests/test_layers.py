@@ -34,7 +34,7 @@ LAYERS = {
     ],
     "innovcnn": [
         ("errors", ["", "errors"]),
-        ("core", ["config", "metrics", "voting", "pnp", "fields"]),
+        ("core", ["config", "metrics", "keypoint_refit", "voting", "pnp", "fields"]),
         ("nets", ["nets", "nets.resnet", "nets.pvnet", "nets.innovation", "nets.losses", "nets.precision",
                   "nets.checkpoints", "nets.budget"]),
         ("data", ["data", "data.augment", "data.selection", "data.sources", "data.dataset"]),
