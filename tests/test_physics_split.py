@@ -105,6 +105,20 @@ def _views(scene: Path):
                insts, png.astype(np.float64) * c["depth_scale"])
 
 
+def _reference_views(root: Path, models: dict):
+    """Per view of every physics scene under ``root``: (scene, im_id, instances, depth mm, [(mask, z)] of each
+    object rasterised alone, zs (n + 1, H, W) the objects' and the plane's camera z, inf where absent, and the
+    written full and visible masks (each a list of (H, W) bool))."""
+    W, H = CAM["width"], CAM["height"]
+    for scene in sorted((root / "train_physics").iterdir()):
+        for im, K, R_w2c, t_w2c, insts, depth in _views(scene):
+            refs = [rasterize(models[o].vertices, models[o].faces, R, t, K, W, H) for o, R, t in insts]
+            zs = np.stack([np.where(m, z, np.inf) for m, z in refs] + [_plane_depth(K, R_w2c, t_w2c, W, H)])
+            full, vis = ([cv2.imread(str(scene / kind / f"{im:06d}_{j:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
+                          for j in range(len(insts))] for kind in ("mask", "mask_visib"))
+            yield scene, im, insts, depth, refs, zs, full, vis
+
+
 def _world(R_w2c, t_w2c, R_m2c, t_m2c):
     return R_w2c.T @ R_m2c, R_w2c.T @ (t_m2c - t_w2c)
 
@@ -188,29 +202,23 @@ def test_masks_and_depth_match_a_reference_with_the_plane(drop):
     models = _models(drop)
     W, H = CAM["width"], CAM["height"]
     n = 0
-    for scene in sorted((drop / "train_physics").iterdir()):
+    for scene, im, _insts, depth, refs, zs, fulls, viss in _reference_views(drop, models):
         info = json.loads((scene / "scene_gt_info.json").read_text())
-        for im, K, R_w2c, t_w2c, insts, depth in _views(scene):
-            plane = _plane_depth(K, R_w2c, t_w2c, W, H)
-            refs = [rasterize(models[o].vertices, models[o].faces, R, t, K, W, H) for o, R, t in insts]
-            zs = np.stack([np.where(m, z, np.inf) for m, z in refs] + [plane])
-            owner, nearest = zs.argmin(0), zs.min(0)
-            # depth: the nearest of the objects and the plane, everywhere the plane or an object is
-            both = np.isfinite(nearest) & (depth > 0)
-            assert (np.isfinite(nearest) ^ (depth > 0)).sum() <= 2 + 0.01 * W * H
-            err = np.abs(depth[both] - nearest[both])
-            tol = 0.05 + 2 * _depth_step_mm(nearest[both]) + 0.01           # the PNG's 0.1 mm, the depth buffer
-            assert np.mean(err <= tol) >= 0.98 and np.median(err) <= 0.05, np.percentile(err, [50, 98, 100])
-            for j, (mask, _) in enumerate(refs):
-                full = cv2.imread(str(scene / "mask" / f"{im:06d}_{j:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
-                vis = cv2.imread(str(scene / "mask_visib" / f"{im:06d}_{j:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
-                ref_vis = (owner == j) & np.isfinite(nearest)
-                assert mask.sum() > 300
-                assert (full & mask).sum() / (full | mask).sum() >= 0.97
-                assert (vis & ref_vis).sum() / max((vis | ref_vis).sum(), 1) >= 0.95 or (vis ^ ref_vis).sum() <= 6
-                e = info[str(im)][j]
-                assert e["px_count_all"] == full.sum() and e["px_count_visib"] == vis.sum()
-                n += 1
+        owner, nearest = zs.argmin(0), zs.min(0)
+        # depth: the nearest of the objects and the plane, everywhere the plane or an object is
+        both = np.isfinite(nearest) & (depth > 0)
+        assert (np.isfinite(nearest) ^ (depth > 0)).sum() <= 2 + 0.01 * W * H
+        err = np.abs(depth[both] - nearest[both])
+        tol = 0.05 + 2 * _depth_step_mm(nearest[both]) + 0.01           # the PNG's 0.1 mm, the depth buffer
+        assert np.mean(err <= tol) >= 0.98 and np.median(err) <= 0.05, np.percentile(err, [50, 98, 100])
+        for j, ((mask, _), full, vis) in enumerate(zip(refs, fulls, viss)):
+            ref_vis = (owner == j) & np.isfinite(nearest)
+            assert mask.sum() > 300
+            assert (full & mask).sum() / (full | mask).sum() >= 0.97
+            assert (vis & ref_vis).sum() / max((vis | ref_vis).sum(), 1) >= 0.95 or (vis ^ ref_vis).sum() <= 6
+            e = info[str(im)][j]
+            assert e["px_count_all"] == full.sum() and e["px_count_visib"] == vis.sum()
+            n += 1
     assert n == 18 * 3
 
 
@@ -262,22 +270,16 @@ def test_two_workers_and_kill_9_then_resume_give_the_same_bytes(drop, work):
 
 def test_distractors_have_no_rows_and_occlude(clutter):
     models = _models(clutter)
-    W, H = CAM["width"], CAM["height"]
     occluded = 0
-    for scene in sorted((clutter / "train_physics").iterdir()):
+    for scene, _im, insts, depth, refs, zs, fulls, viss in _reference_views(clutter, models):
         rec = json.loads((scene / "scene_physics.json").read_text())
         assert 5 <= rec["distractors"] <= 7 and rec["objects"] == [1, 2]
-        for im, K, R_w2c, t_w2c, insts, depth in _views(scene):
-            assert [o for o, _, _ in insts] == [1, 2]                               # no row for a distractor
-            refs = [rasterize(models[o].vertices, models[o].faces, R, t, K, W, H) for o, R, t in insts]
-            zs = np.stack([np.where(m, z, np.inf) for m, z in refs] + [_plane_depth(K, R_w2c, t_w2c, W, H)])
-            for j, (mask, z) in enumerate(refs):
-                vis = cv2.imread(str(scene / "mask_visib" / f"{im:06d}_{j:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
-                full = cv2.imread(str(scene / "mask" / f"{im:06d}_{j:06d}.png"), cv2.IMREAD_GRAYSCALE) > 0
-                assert not (vis & ~full).any()
-                # visible among the objects and the plane, hidden in the image by something nearer: a distractor
-                hidden = (zs.argmin(0) == j) & ~vis & (depth > 0) & (depth < np.where(mask, z, 0) - 1.0)
-                occluded += hidden.sum() > 20 and vis.sum() < full.sum()
+        assert [o for o, _, _ in insts] == [1, 2]                               # no row for a distractor
+        for j, ((mask, z), full, vis) in enumerate(zip(refs, fulls, viss)):
+            assert not (vis & ~full).any()
+            # visible among the objects and the plane, hidden in the image by something nearer: a distractor
+            hidden = (zs.argmin(0) == j) & ~vis & (depth > 0) & (depth < np.where(mask, z, 0) - 1.0)
+            occluded += hidden.sum() > 20 and vis.sum() < full.sum()
     assert occluded >= 1
 
 
