@@ -151,6 +151,31 @@ def test_several_instances(renderer):
         assert iou(out.masks_visib[i], drawn & (owner == i)) >= 0.99
 
 
+def test_full_masks_at_the_border_outside_and_across_the_near_plane(renderer):
+    """The lone passes of the full masks are cleared, drawn and read in each instance's box of pixels: the
+    masks equal whole-image single renders for an instance inside, one cut by the image's right edge, one wholly
+    outside (no pass) and one reaching behind the near plane (a whole-image pass)."""
+    blob = blob_mesh()
+    R1, R2, R3 = (Rotation.from_euler("xyz", e, degrees=True).as_matrix()
+                  for e in ([10, 20, 30], [-40, 15, 70], [90, 0, -20]))
+    insts = [(1, R1, np.array([0.0, 0.0, 600.0])),
+             (1, R2, np.array([320.0, 20.0, 600.0])),          # across the right edge (u = W at x ~ 330)
+             (1, R3, np.array([-2000.0, 0.0, 600.0])),         # wholly left of the image
+             (1, R1, np.array([5.0, 5.0, 30.0]))]              # nearer than its own size: behind the near plane
+    boxes = [render._pixel_box(blob.vertices, R, t, K_LM, W, H, renderer.znear) for _, R, t in insts]
+    assert boxes[0] is not None and boxes[0][1] - boxes[0][0] < H / 2 and boxes[1][3] == W
+    assert boxes[2] is not None and boxes[2][3] <= boxes[2][2] and boxes[3] is None
+    out = renderer.render(insts, K_LM)
+    for i, inst in enumerate(insts):
+        single = renderer.render([inst], K_LM)
+        assert np.array_equal(out.masks[i], single.masks[0]), i
+    assert out.masks[1][:, W - 1].any() and out.masks[1].sum() > 500
+    assert out.masks[2].sum() == 0 and out.masks[3].sum() > 0
+    for (r0, r1, c0, c1), m in zip(boxes[:2], out.masks[:2]):   # every pixel of the mask inside its box
+        rows, cols = np.nonzero(m)
+        assert rows.min() >= r0 and rows.max() < r1 and cols.min() >= c0 and cols.max() < c1
+
+
 def uniform_mesh() -> trimesh.Trimesh:
     m = blob_mesh()
     m.visual = trimesh.visual.ColorVisuals(m, vertex_colors=np.tile([200, 150, 60, 255], (len(m.vertices), 1)))

@@ -156,10 +156,24 @@ def _renderer_class(pyrender, GL):
             super().__init__(width, height)
             self._program_cache = ProgramCache()
             self.multisample_pass = False
+            self.read_box = None  # (x, y, w, h) GL window px: a depth-only pass cleared, drawn and read there only
             self._fbos = {}   # samples -> (framebuffer, colour rb, depth rb, (w, h))
 
         def __del__(self):
             pass
+
+        def render(self, scene, flags, seg_node_map=None):
+            box = self.read_box
+            if box is None:
+                return super().render(scene, flags, seg_node_map)
+            if not flags & pyrender.RenderFlags.DEPTH_ONLY or self.multisample_pass:
+                raise RendererError("read_box is for single-sampled depth-only passes")
+            GL.glEnable(GL.GL_SCISSOR_TEST)      # the clear and the draw touch the box only
+            GL.glScissor(*box)
+            try:
+                return super().render(scene, flags, seg_node_map)
+            finally:
+                GL.glDisable(GL.GL_SCISSOR_TEST)
 
         def _fbo(self, samples):
             dims = (self.viewport_width, self.viewport_height)
@@ -192,7 +206,7 @@ def _renderer_class(pyrender, GL):
         def _read_main_framebuffer(self, scene, flags):
             """Returns (colour (H, W, 3) uint8 or None, depth-buffer values (H, W) uint32 in [0, 2**24 - 1]
             or None); rows top to bottom. A multisampled pass returns colour only, resolved through the
-            single-sampled framebuffer."""
+            single-sampled framebuffer. With ``read_box`` (a depth-only pass) the depth is the box's (h, w)."""
             w, h = self.viewport_width, self.viewport_height
             GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
             if self.multisample_pass:
@@ -204,7 +218,8 @@ def _renderer_class(pyrender, GL):
                 return _read_color(GL, w, h), None
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._fbos[0][0])
             # 24-bit depth read as 32-bit unsigned (faster than float in Mesa, exact): the top 24 bits
-            buf = GL.glReadPixels(0, 0, w, h, GL.GL_DEPTH_COMPONENT, GL.GL_UNSIGNED_INT)
+            x, y, w, h = self.read_box or (0, 0, w, h)
+            buf = GL.glReadPixels(x, y, w, h, GL.GL_DEPTH_COMPONENT, GL.GL_UNSIGNED_INT)
             depth = (np.frombuffer(buf, dtype=np.uint32).reshape(h, w)[::-1] >> 8)
             color = None if flags & pyrender.RenderFlags.DEPTH_ONLY else _read_color(GL, w, h)
             return color, depth

@@ -65,6 +65,23 @@ def _linear_depth(d_buffer: np.ndarray, znear: float, zfar: float) -> np.ndarray
     return out
 
 
+def _pixel_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, W: int, H: int,
+               znear: float) -> tuple[int, int, int, int] | None:
+    """Rows [r0, r1) and columns [c0, c1) of the image that hold every pixel a mesh with vertices ``points``
+    (N, 3) mm at pose (R, t) can cover (its projection lies in the hull of its projected vertices; 2 px of
+    margin), clipped to the W x H image (empty when it misses the image). None when a vertex is not in front
+    of the near plane ``znear`` mm (clipping there moves the projection)."""
+    pc = points.astype(np.float64) @ R.T + t
+    z = pc[:, 2]
+    if not (z > znear * (1.0 + 1e-3)).all():
+        return None
+    uv = pc @ K.T
+    u, v = uv[:, 0] / z, uv[:, 1] / z
+    c0, c1 = max(int(np.floor(u.min())) - 2, 0), min(int(np.ceil(u.max())) + 3, W)
+    r0, r1 = max(int(np.floor(v.min())) - 2, 0), min(int(np.ceil(v.max())) + 3, H)
+    return r0, r1, c0, c1
+
+
 # ----------------------------------------------------------------------------------------------- renderer
 
 
@@ -260,18 +277,22 @@ class Renderer:
             node.mesh.is_visible = True
         self._visible = set(nodes)
 
-    def _draw(self, depth_only: bool, multisample: bool = False):
-        """One pass over the visible nodes; returns (colour or None, window depth or None)."""
+    def _draw(self, depth_only: bool, multisample: bool = False, box: tuple | None = None):
+        """One pass over the visible nodes; returns (colour or None, window depth or None). ``box`` (x, y, w,
+        h) GL window px (from the bottom left), a depth-only pass only: cleared, drawn and read there, the depth
+        (h, w) rows top to bottom."""
         flags = self._pr.RenderFlags.OFFSCREEN
         if depth_only:
             flags |= self._pr.RenderFlags.DEPTH_ONLY
         gl = self._gl
         gl.viewport_width, gl.viewport_height = self.width, self.height
         gl.multisample_pass = multisample
+        gl.read_box = box
         try:
             return gl.render(self._scene, flags)
         finally:
             gl.multisample_pass = False
+            gl.read_box = None
 
     # -- rendering --
 
@@ -294,7 +315,8 @@ class Renderer:
         material's ``color_gain`` (a large textured ground plane costs a sixth of a lit one so on a CPU).
 
         One instance: a single pass; full and visible masks are both ``depth > 0``. Several: also one
-        depth-only pass per masked instance alone for its full mask; a scene pixel is visible for the masked
+        depth-only pass per masked instance alone for its full mask (only in the box of pixels its projection
+        can reach; none for an instance wholly outside the image); a scene pixel is visible for the masked
         instance whose lone depth equals the scene depth there (within 4 steps of the 24-bit depth buffer),
         the nearest one on ties.
         """
@@ -350,24 +372,33 @@ class Renderer:
         if n == 1 and n_masked == 1:
             mask = (depth > 0)[None]
             return RenderOutput(color, depth, mask, mask.copy())
-        masks, masks_visib = self._masks(nodes[:n_masked], d_buf)
+        masks, masks_visib = self._masks(nodes[:n_masked], insts[:n_masked], K, d_buf)
         return RenderOutput(color, depth, masks, masks_visib)
 
-    def _masks(self, nodes: list, d_buf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Full and visible masks (n, H, W) bool of ``nodes`` in the drawn scene whose depth buffer is
-        ``d_buf`` (H, W): full masks from lone depth-only passes; a drawn pixel is visible for the node whose
-        lone depth-buffer value equals the scene's (within a few steps; the nearest on ties): exact and
-        disjoint."""
+    def _masks(self, nodes: list, insts: list, K: np.ndarray, d_buf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Full and visible masks (n, H, W) bool of ``nodes`` (the instances ``insts``) in the drawn scene
+        whose depth buffer is ``d_buf`` (H, W): full masks from lone depth-only passes, each cleared, drawn and
+        read only in the box that holds the instance's projection (:func:`_pixel_box`; the same values as a
+        whole-image pass, which an instance reaching behind the near plane gets); a drawn pixel is visible for
+        the node whose lone depth-buffer value equals the scene's (within a few steps; the nearest on ties):
+        exact and disjoint."""
         n, (H, W) = len(nodes), d_buf.shape
-        lone = np.empty((n, H * W), np.uint32)
-        for i, node in enumerate(nodes):
-            self._show({node})
-            lone[i] = self._draw(depth_only=True)[1].reshape(-1)
-        masks = lone < _DEPTH_MAX
+        lone = np.full((n, H, W), _DEPTH_MAX, np.uint32)
+        for i, (node, (obj_id, R, t)) in enumerate(zip(nodes, insts)):
+            box = _pixel_box(self._objects[obj_id].positions, R, t, K, W, H, self.znear)
+            if box is None:
+                self._show({node})
+                lone[i] = self._draw(depth_only=True)[1]
+            elif box[1] > box[0] and box[3] > box[2]:          # else wholly outside the image: no pixel
+                r0, r1, c0, c1 = box
+                self._show({node})
+                lone[i, r0:r1, c0:c1] = self._draw(depth_only=True, box=(c0, H - r1, c1 - c0, r1 - r0))[1]
+        lone_flat = lone.reshape(n, H * W)
+        masks = lone_flat < _DEPTH_MAX
         drawn = np.flatnonzero((d_buf.reshape(-1) < _DEPTH_MAX) & masks.any(axis=0))   # only those can be visible
         masks_visib = np.zeros((n, H * W), bool)
         if n:
-            diff = np.abs(lone[:, drawn].astype(np.int64) - d_buf.reshape(-1)[drawn].astype(np.int64))
+            diff = np.abs(lone_flat[:, drawn].astype(np.int64) - d_buf.reshape(-1)[drawn].astype(np.int64))
             diff[~masks[:, drawn]] = _DEPTH_MAX + 1
             owner = np.argmin(diff, axis=0)
             ok = diff[owner, np.arange(len(drawn))] <= _VISIBLE_TOLERANCE_STEPS
