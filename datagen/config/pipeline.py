@@ -466,6 +466,19 @@ def content_settings(settings: dict) -> dict:
     return {k: v for k, v in flatten(settings).items() if not output_neutral(k)}
 
 
+def is_procedural(spec: str) -> bool:
+    """Whether a source setting (``backgrounds.source``, ``train_physics.distractors.source``) names the
+    procedural pool (``procedural``, any case, spaces around allowed) rather than a folder."""
+    return spec.strip().lower() == "procedural"
+
+
+def distractor_folder(cfg: PipelineConfig) -> Path | None:
+    """The folder of distractor meshes of the physics scenes (relative to the pipeline file's folder); None
+    for procedural distractors."""
+    src = cfg.train_physics.distractors.source
+    return None if is_procedural(src) else resolve_path(cfg, src)
+
+
 @typing.overload
 def resolve_path(cfg: PipelineConfig, p: str) -> Path: ...
 @typing.overload

@@ -26,7 +26,7 @@ import numpy as np
 import trimesh
 
 from ..bop.layout import refuse_linked_folder
-from ..config.pipeline import ConfigError, PipelineConfig, resolve_path
+from ..config.pipeline import ConfigError, PipelineConfig, distractor_folder
 from ..config.splits import SPLITS
 from ..frame import Frame, Instance
 from ..geometry import bbox_obj, project_points
@@ -146,17 +146,12 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_\-]+", "_", name) or "mesh"
 
 
-def _folder(cfg: PipelineConfig) -> Path | None:
-    src = cfg.train_physics.distractors.source
-    return None if src.strip().lower() == "procedural" else resolve_path(cfg, src)
-
-
 def check_physics_inputs(cfg: PipelineConfig, meshes: dict) -> None:
     """What needs the meshes, before anything is written (ConfigError, one line): a distractor folder that is
     missing or holds no .ply / .obj mesh, and a bin narrower than an object's bounding sphere (or the largest
     procedural distractor's). ``meshes``: {obj_id: Mesh}."""
     p = cfg.train_physics
-    folder = _folder(cfg)
+    folder = distractor_folder(cfg)
     radii = {f"object {oid}": float(np.linalg.norm(m.vertices, axis=1).max()) for oid, m in meshes.items()}
     if folder is None:
         radii["a distractor"] = float(p.distractors.size_mm[1]) / 2
@@ -173,7 +168,7 @@ def _object_bodies(ctx: GenContext, root: Path) -> dict:
 
 
 def _folder_distractors(cfg: PipelineConfig, root: Path) -> list | None:
-    folder = _folder(cfg)
+    folder = distractor_folder(cfg)
     if folder is None:
         return None
     out = []

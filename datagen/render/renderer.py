@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from ..geometry import project_points
 from .gl import _STATE, RENDERERS, RendererError, _context, _import_pyrender, resolve_platform
 from .gpu_mesh import ObjectData, object_data
 from .lighting import DEFAULT_MATERIAL, Lighting, default_lighting
@@ -71,12 +72,9 @@ def _pixel_box(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, 
     (N, 3) mm at pose (R, t) can cover (its projection lies in the hull of its projected vertices; 2 px of
     margin), clipped to the W x H image (empty when it misses the image). None when a vertex is not in front
     of the near plane ``znear`` mm (clipping there moves the projection)."""
-    pc = points.astype(np.float64) @ R.T + t
-    z = pc[:, 2]
-    if not (z > znear * (1.0 + 1e-3)).all():
+    if not (points.astype(np.float64) @ R[2] + t[2] > znear * (1.0 + 1e-3)).all():
         return None
-    uv = pc @ K.T
-    u, v = uv[:, 0] / z, uv[:, 1] / z
+    u, v = project_points(points, R, t, K).T
     c0, c1 = max(int(np.floor(u.min())) - 2, 0), min(int(np.ceil(u.max())) + 3, W)
     r0, r1 = max(int(np.floor(v.min())) - 2, 0), min(int(np.ceil(v.max())) + 3, H)
     return r0, r1, c0, c1
@@ -386,12 +384,13 @@ class Renderer:
         lone = np.full((n, H, W), _DEPTH_MAX, np.uint32)
         for i, (node, (obj_id, R, t)) in enumerate(zip(nodes, insts)):
             box = _pixel_box(self._objects[obj_id].positions, R, t, K, W, H, self.znear)
+            if box is not None and (box[1] <= box[0] or box[3] <= box[2]):
+                continue                                       # wholly outside the image: no pixel, no pass
+            self._show({node})
             if box is None:
-                self._show({node})
                 lone[i] = self._draw(depth_only=True)[1]
-            elif box[1] > box[0] and box[3] > box[2]:          # else wholly outside the image: no pixel
+            else:
                 r0, r1, c0, c1 = box
-                self._show({node})
                 lone[i, r0:r1, c0:c1] = self._draw(depth_only=True, box=(c0, H - r1, c1 - c0, r1 - r0))[1]
         lone_flat = lone.reshape(n, H * W)
         masks = lone_flat < _DEPTH_MAX

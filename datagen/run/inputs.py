@@ -13,7 +13,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from ..config.pipeline import PipelineConfig, resolve_path
+from ..config.pipeline import PipelineConfig, distractor_folder, is_procedural, resolve_path
 from ..config.splits import SPLITS
 from ..models.mesh import mesh_input_files
 from ..scene import backgrounds as bgmod
@@ -55,16 +55,15 @@ def input_digests(cfg: PipelineConfig) -> dict[str, str]:
             out[f"object {o.id} {kind} {f}"] = _file_digest(f)
     b = cfg.backgrounds
     for what, spec in (("backgrounds.source", b.source), ("backgrounds.test_source", b.test_source)):
-        if spec and spec.strip().lower() != "procedural":
+        if spec and not is_procedural(spec):
             photos = bgmod.FolderBackgrounds(resolve_path(cfg, spec), cfg.camera.width, cfg.camera.height)
             out[f"{what} {photos.folder}"] = _listing_digest(photos.folder, list(photos.files))
     if cfg.poses.sampler == "scene_gt" and cfg.poses.scene_gt:
         p = resolve_path(cfg, cfg.poses.scene_gt)
         if p.is_file():
             out[f"poses.scene_gt {p}"] = _file_digest(p)
-    src = cfg.train_physics.distractors.source
-    if src.strip().lower() != "procedural" and any(s.is_physics(cfg) and s.count(cfg) for s in SPLITS.values()):
-        folder = resolve_path(cfg, src)
+    folder = distractor_folder(cfg)
+    if folder is not None and any(s.is_physics(cfg) and s.count(cfg) for s in SPLITS.values()):
         for f in (mesh_files(folder) if folder.is_dir() else []):
             out[f"train_physics.distractors.source {f}"] = _file_digest(f)
     if cfg.train_fuse.count and not cfg.train_fuse.reads_dataset:

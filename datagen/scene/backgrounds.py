@@ -16,6 +16,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from ..config.pipeline import is_procedural
 from ..errors import DatagenError
 
 __all__ = ["BackgroundError", "IMAGE_EXTENSIONS", "FolderBackgrounds", "ProceduralBackgrounds",
@@ -380,7 +381,7 @@ def background_source(spec: str, width: int, height: int, base_dir: str | Path =
     go to it)."""
     if not isinstance(spec, str) or not spec.strip():
         raise BackgroundError(f"background source must be 'procedural' or a folder path, got {spec!r}")
-    if spec.strip().lower() == "procedural":
+    if is_procedural(spec):
         return ProceduralBackgrounds(width, height, seed=seed, pool=procedural_pool)
     path = Path(spec).expanduser()
     if not path.is_absolute():
