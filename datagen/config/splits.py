@@ -25,7 +25,7 @@ import importlib
 from dataclasses import dataclass
 
 __all__ = ["Split", "SPLITS", "PHASES", "RENDER", "FUSE", "PHYSICS", "TRAINING_SPLITS", "MAX_SCENE_ID",
-           "SCENES_PER_OBJECT", "scene_count"]
+           "SCENES_PER_OBJECT", "scene_count", "makes_physics_scenes"]
 
 #: scene folders have 6-digit names (BOP); per-object splits number object o's scenes o * 1000 + n
 MAX_SCENE_ID = 999_999
@@ -92,6 +92,14 @@ class Split:
         """Images per shard (the unit of work): a whole physics scene, else ``generate.shard_size``."""
         return cfg.train_physics.views if self.is_physics(cfg) else cfg.generate.shard_size
 
+    def scene_size_key(self, cfg) -> str:
+        """The setting :meth:`scene_size` reads, as a dotted key."""
+        return "train_physics.views" if self.is_physics(cfg) else "generate.scene_size"
+
+    def shard_size_key(self, cfg) -> str:
+        """The setting :meth:`shard_size` reads, as a dotted key."""
+        return "train_physics.views" if self.is_physics(cfg) else "generate.shard_size"
+
     def maker_of(self, cfg) -> tuple[str, tuple[str, ...]]:
         """(maker, maker_args) for the section's kind in ``cfg``."""
         kind = self.kind(cfg)
@@ -114,6 +122,11 @@ class Split:
     def first_scene(self, obj_id: int) -> int:
         """The id of the first scene of object ``obj_id``'s images (per-object splits) or of the split."""
         return obj_id * SCENES_PER_OBJECT if self.per_object else 0
+
+
+def makes_physics_scenes(cfg) -> bool:
+    """Does the pipeline ``cfg`` ask for images of physics scenes (a physics split with a nonzero count)?"""
+    return any(s.is_physics(cfg) and s.count(cfg) for s in SPLITS.values())
 
 
 def scene_count(n_images: int, scene_size: int) -> int:

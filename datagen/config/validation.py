@@ -234,7 +234,7 @@ def _check_scene_numbering(cfg: PipelineConfig, where: str) -> None:
         n = scene_count(count, size)
         if not split.per_object:
             if n - 1 > MAX_SCENE_ID:
-                key = "train_physics.views" if split.is_physics(cfg) else "generate.scene_size"
+                key = split.scene_size_key(cfg)
                 raise ConfigError(f"{where}: '{split.count_key}' {count} in scenes of '{key}' {size} gives {n} "
                                   f"scenes, more than 6-digit scene ids allow; raise {key}")
             continue
@@ -274,9 +274,8 @@ def check_plan_size(cfg: PipelineConfig, where: str = "<config>") -> None:
     split = SPLITS[key.removesuffix(".count")]
     count = split.count(cfg)
     per_object = f" x {len(cfg.objects)} objects" if split.per_object and len(cfg.objects) > 1 else ""
-    raise_ = ("train_physics.views" if split.is_physics(cfg)
-              else "generate.shard_size (and generate.scene_size, a multiple of it)")
-    size_key = "train_physics.views" if split.is_physics(cfg) else "generate.shard_size"
+    size_key = split.shard_size_key(cfg)
+    raise_ = size_key if split.is_physics(cfg) else f"{size_key} (and generate.scene_size, a multiple of it)"
     raise ConfigError(f"{where}: '{key}' {count}{per_object} gives {shards[key]} shards of '{size_key}' "
                       f"{split.shard_size(cfg)} ({total} shards in all), but a run plans at most {MAX_SHARDS} "
                       f"shards (the plan is held in memory); lower the count, or raise {raise_}")

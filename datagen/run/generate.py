@@ -71,7 +71,7 @@ import numpy as np
 
 from ..bop.runlock import RUN_FILE, GenerationError, claim_run, io_error, refuse_if_in_use, release_run
 from ..config.pipeline import ConfigError, PipelineConfig, resolve_path
-from ..config.splits import FUSE, PHASES, RENDER, SPLITS
+from ..config.splits import FUSE, PHASES, RENDER, SPLITS, makes_physics_scenes
 from ..config.validation import check_plan_size
 from ..render.context import get_context
 from .dataset_files import prepare_output, refuse_linked_folders, write_dataset_files
@@ -281,7 +281,7 @@ def _preflight(cfg: PipelineConfig, ctx) -> None:
     from ..render.physics_scenes import check_physics_inputs
     from ..scene.poses import PoseSamplingError
     check_plan_size(cfg)
-    if any(s.is_physics(cfg) and s.count(cfg) for s in SPLITS.values()):
+    if makes_physics_scenes(cfg):
         check_physics_inputs(cfg, ctx.meshes)
     if cfg.train_fuse.count and not cfg.train_fuse.reads_dataset \
             and not resolve_path(cfg, cfg.train_fuse.source).is_dir():

@@ -14,7 +14,7 @@ import hashlib
 from pathlib import Path
 
 from ..config.pipeline import PipelineConfig, distractor_folder, is_procedural, resolve_path
-from ..config.splits import SPLITS
+from ..config.splits import makes_physics_scenes
 from ..models.mesh import mesh_input_files
 from ..scene import backgrounds as bgmod
 from ..scene.distractors import mesh_files
@@ -63,7 +63,7 @@ def input_digests(cfg: PipelineConfig) -> dict[str, str]:
         if p.is_file():
             out[f"poses.scene_gt {p}"] = _file_digest(p)
     folder = distractor_folder(cfg)
-    if folder is not None and any(s.is_physics(cfg) and s.count(cfg) for s in SPLITS.values()):
+    if folder is not None and makes_physics_scenes(cfg):
         for f in (mesh_files(folder) if folder.is_dir() else []):
             out[f"train_physics.distractors.source {f}"] = _file_digest(f)
     if cfg.train_fuse.count and not cfg.train_fuse.reads_dataset:
