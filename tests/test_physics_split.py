@@ -336,12 +336,13 @@ def test_bad_physics_settings_are_one_line_errors(tmp_path, run, section, needle
 
 
 def test_a_dataset_made_before_test_kind_existed_resumes(tmp_path, run):
-    """dataset.yaml of an older datagen has no test.kind and no train_physics: a resume takes them at their
-    defaults (the test split is then made as before)."""
+    """dataset.yaml of an older datagen has no test.kind, no train_physics and no train_fuse.mesh_distractors:
+    a resume takes them at their defaults (the test split is then made as before)."""
     p = small_pipeline(tmp_path, rendered=0, test=2, camera=SMALL_CAM)
     assert run("generate", p)[0] == 0
     meta_file = tmp_path / "out" / "dataset.yaml"
     meta = yaml.safe_load(meta_file.read_text())
     del meta["config"]["test"]["kind"], meta["config"]["val"]["kind"], meta["config"]["train_physics"]
+    del meta["config"]["train_fuse"]["mesh_distractors"]
     meta_file.write_text(yaml.safe_dump(meta))
     assert run("generate", p, "--resume")[0] == 0

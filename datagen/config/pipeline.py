@@ -26,7 +26,7 @@ __all__ = [
     "ConfigError", "from_dict", "to_dict", "load_pipeline", "override", "PipelineConfig", "ObjectConfig",
     "CameraConfig", "KeypointConfig", "RenderConfig", "LightingConfig", "MaterialConfig", "PoseConfig",
     "BackgroundConfig", "SplitConfig", "TestSplitConfig", "FuseConfig", "GenerateConfig", "PhysicsConfig",
-    "BinConfig", "DistractorConfig", "ViewConfig", "RestConfig", "LINEMOD_K",
+    "BinConfig", "DistractorConfig", "MeshDistractorConfig", "ViewConfig", "RestConfig", "LINEMOD_K",
 ]
 
 LINEMOD_K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]
@@ -187,6 +187,16 @@ class DistractorConfig:
 
 
 @dataclass
+class MeshDistractorConfig(DistractorConfig):
+    """Distractors of fused images rendered from meshes (``train_fuse.mesh_distractors``): ``count`` [min, max]
+    cut-outs pasted into each fused image (default [0, 0]: off), not annotated; each is drawn from ``pool``
+    renders of ``source`` (as for physics scenes: procedural shapes of ``size_mm`` across, or a folder of .ply /
+    .obj meshes in mm) made once per worker from the seed alone, at the pose sampler's distances."""
+    count: list = field(default_factory=lambda: [0, 0])
+    pool: int = 64
+
+
+@dataclass
 class ViewConfig:
     """The cameras of a physics scene, on a hemisphere band around the objects' centroid: ``distance_mm`` and
     ``elevation_deg`` (above the plane) [min, max], azimuth uniform, the look-at point moved by up to
@@ -236,7 +246,8 @@ class FuseConfig:
     source: str = "train_render"       # train_render, or a path to a BOP split (scene folders)
     source_objects: list = field(default_factory=list)  # restrict pool; empty: all
     source_min_visib_fract: float = 0.98  # cut-outs only from (nearly) whole source instances
-    distractors: int = 0
+    distractors: int = 0               # cut-outs of the source split's objects outside the pipeline
+    mesh_distractors: MeshDistractorConfig = field(default_factory=MeshDistractorConfig)
     min_visible_fraction: float = 0.25
     on_low_visibility: Literal["redraw", "drop"] = "redraw"
     max_truncation: float = 0.3
@@ -472,11 +483,12 @@ def is_procedural(spec: str) -> bool:
     return spec.strip().lower() == "procedural"
 
 
-def distractor_folder(cfg: PipelineConfig) -> Path | None:
-    """The folder of distractor meshes of the physics scenes (relative to the pipeline file's folder); None
-    for procedural distractors."""
-    src = cfg.train_physics.distractors.source
-    return None if is_procedural(src) else resolve_path(cfg, src)
+def distractor_folder(cfg: PipelineConfig, split: str = "train_physics") -> Path | None:
+    """The folder of distractor meshes of the physics scenes (``split`` train_physics) or of the fused images
+    (train_fuse, its ``mesh_distractors``), relative to the pipeline file's folder; None for procedural
+    distractors."""
+    d = cfg.train_physics.distractors if split == "train_physics" else cfg.train_fuse.mesh_distractors
+    return None if is_procedural(d.source) else resolve_path(cfg, d.source)
 
 
 @typing.overload

@@ -56,6 +56,14 @@ def check_fuse_config(cfg: FuseConfig, where: str = "<config>") -> None:
             raise ConfigError(f"{where}: 'train_fuse.{key}' must be a number in [{lo}, {hi}], got {v!r}")
     if isinstance(cfg.distractors, bool) or not isinstance(cfg.distractors, int) or cfg.distractors < 0:
         raise ConfigError(f"{where}: 'train_fuse.distractors' must be an integer >= 0, got {cfg.distractors!r}")
+    md = cfg.mesh_distractors
+    check_range(md.count, "train_fuse.mesh_distractors.count", 0, integer=True, where=where)
+    check_range(md.size_mm, "train_fuse.mesh_distractors.size_mm", 0.0, strict_lo=True, where=where)
+    if isinstance(md.pool, bool) or not isinstance(md.pool, int) or md.pool < 1:
+        raise ConfigError(f"{where}: 'train_fuse.mesh_distractors.pool' must be an integer >= 1, got {md.pool!r}")
+    if not isinstance(md.source, str) or not md.source.strip():
+        raise ConfigError(f"{where}: 'train_fuse.mesh_distractors.source' must be 'procedural' or a folder of "
+                          f".ply / .obj meshes, got {md.source!r}")
     lo, hi = check_range(cfg.instances_per_image, "train_fuse.instances_per_image", integer=True, where=where)
     if (lo, hi) != (0, 0) and lo < 1:
         raise ConfigError(f"{where}: 'train_fuse.instances_per_image' must be [0, 0] (all objects once) or "

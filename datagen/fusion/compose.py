@@ -13,8 +13,9 @@ and ``cv2.warpPerspective``; so H is used with OpenCV as it is (only composed wi
 Units: millimetres for poses, pixels for images.
 
 Per image (:func:`fused_frame`): a background; every object of the set at most once (by default all of them,
-as in PVNet), plus optional unannotated distractor cut-outs (objects of the source split that the pipeline
-does not have). Instances are pasted far to near (by t_new z, largest first). The full mask of an instance is
+as in PVNet), plus optional unannotated distractor cut-outs: objects of the source split that the pipeline
+does not have (``distractors``), and renders of distractor meshes (``mesh_distractors``: procedural shapes or
+a folder of meshes, :mod:`datagen.fusion.mesh_cutouts`). Instances are pasted far to near (by t_new z, largest first). The full mask of an instance is
 its warped cut-out mask (within the image); its visible mask is the full mask minus the union of the full
 masks of every instance pasted over it, exactly. Placements are drawn first (only masks are warped), every
 annotated instance is checked (truncation, visible fraction) and a failing one is redrawn alone while all
@@ -55,6 +56,7 @@ from ..config.pipeline import FuseConfig
 from ..frame import Frame, Instance
 from ..geometry import bbox_obj, project_points
 from .blend import paste
+from .mesh_cutouts import mesh_distractor_pool
 from .placement import Placement, paste_order, place_cutout, visible_fractions
 from .source import ComposeError, SourceInstance, SourcePool, get_pool
 
@@ -164,6 +166,12 @@ def fuse(ctx, rng: np.random.Generator, root: str | Path | None = None) -> Fused
     for _ in range(fc.distractors):
         sources.append(pool.distractors[int(rng.integers(len(pool.distractors)))])
         annotated.append(False)
+    lo, hi = (int(v) for v in fc.mesh_distractors.count)
+    if hi > 0:                          # drawn only when on, so that other settings keep their images
+        rendered = mesh_distractor_pool(ctx, pool)
+        for _ in range(int(rng.integers(lo, hi + 1))):
+            sources.append(rendered[int(rng.integers(len(rendered)))])
+            annotated.append(False)
     placer = _Placer(ctx, pool, rng)
     placed = [p for p in _place_all(placer, sources, annotated, fc) if p is not None]
     placed = [placed[i] for i in paste_order(placed)]
@@ -189,7 +197,8 @@ def fuse(ctx, rng: np.random.Generator, root: str | Path | None = None) -> Fused
 
 def fused_frame(ctx, rng: np.random.Generator, root: str | Path | None = None) -> Frame:
     """One fused image: cut-outs of the objects of the set (each at most once; all of them unless
-    ``instances_per_image`` says otherwise) and ``distractors`` unannotated cut-outs, moved by exact camera
+    ``instances_per_image`` says otherwise), ``distractors`` unannotated cut-outs of the source split's other
+    objects and ``mesh_distractors`` rendered ones (:mod:`datagen.fusion.mesh_cutouts`), moved by exact camera
     rotations and pasted far to near over a random training background.
 
     Args: ctx: the process's :class:`datagen.render.context.GenContext`; rng: the image's generator (every draw

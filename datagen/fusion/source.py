@@ -25,7 +25,7 @@ from ..scene.backgrounds import image_size
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ComposeError", "SourceInstance", "Cutout", "SourcePool", "get_pool", "source_split_dir"]
+__all__ = ["ComposeError", "SourceInstance", "Cutout", "SourcePool", "get_pool", "source_split_dir", "crop_box"]
 
 _POOL_KEY = "compose.pool"
 _SRC_PAD = 2                      # source crop margin (px) around the mask, for linear interpolation
@@ -154,6 +154,7 @@ class SourcePool:
             raise ComposeError(f"fusion source split {self.split_dir}: no whole, untruncated instance with "
                                f"visib_fract >= {self.min_visib_fract:g} of object(s) {empty}")
         self._cache: OrderedDict = OrderedDict()
+        self._pinned: dict = {}
         self._cache_bytes = 0
         self._cache_limit = int(cache_mb * 2 ** 20)
         log.debug("fusion pool %s: %s annotated sources, %d distractor sources", self.split_dir,
@@ -195,6 +196,8 @@ class SourcePool:
     def cutout(self, src: SourceInstance) -> Cutout:
         """The decoded crop of a source instance (from the LRU cache when there)."""
         key = (src.scene_id, src.im_id, src.inst, src.obj_id)
+        if key in self._pinned:
+            return self._pinned[key]
         c = self._cache.get(key)
         if c is not None:
             self._cache.move_to_end(key)
@@ -219,17 +222,31 @@ class SourcePool:
             raise ComposeError(f"{src.mask_visib}: mask size {mask.shape[::-1]} differs from its image "
                                f"{src.rgb} {img.shape[1::-1]}")
         m = mask > 127
-        ys = np.flatnonzero(m.any(axis=1))
-        xs = np.flatnonzero(m.any(axis=0))
-        if ys.size == 0:
+        crop = crop_box(m)
+        if crop is None:
             raise ComposeError(f"{src.mask_visib}: empty mask for an instance with visib_fract {src.visib_fract:g}")
-        H, W = m.shape
-        by0, by1, bx0, bx1 = int(ys[0]), int(ys[-1]), int(xs[0]), int(xs[-1])
-        x0, y0 = max(bx0 - _SRC_PAD, 0), max(by0 - _SRC_PAD, 0)
-        x1, y1 = min(bx1 + _SRC_PAD + 1, W), min(by1 + _SRC_PAD + 1, H)
+        x0, y0, x1, y1, box = crop
         rgb = cv2.cvtColor(img[y0:y1, x0:x1], cv2.COLOR_BGR2RGB)
-        return Cutout(rgb=rgb, mask=np.where(m[y0:y1, x0:x1], np.uint8(255), np.uint8(0)), x0=x0, y0=y0,
-                       box=(bx0, by0, bx1, by1))
+        return Cutout(rgb=rgb, mask=np.where(m[y0:y1, x0:x1], np.uint8(255), np.uint8(0)), x0=x0, y0=y0, box=box)
+
+    def pin(self, src: SourceInstance, cut: Cutout) -> None:
+        """Make ``cut`` the crop of ``src`` for good (a cut-out that has no file: a rendered mesh distractor)."""
+        self._pinned[(src.scene_id, src.im_id, src.inst, src.obj_id)] = cut
+
+
+def crop_box(m: np.ndarray) -> tuple | None:
+    """The crop of a cut-out around mask ``m`` (H, W) bool: (x0, y0, x1, y1, box), the crop [x0, x1) x [y0, y1)
+    (the mask's box plus a margin for interpolation, within the image) and box = (bx0, by0, bx1, by1) the
+    mask's inclusive pixel bounds; None for an empty mask."""
+    ys = np.flatnonzero(m.any(axis=1))
+    xs = np.flatnonzero(m.any(axis=0))
+    if ys.size == 0:
+        return None
+    H, W = m.shape
+    by0, by1, bx0, bx1 = int(ys[0]), int(ys[-1]), int(xs[0]), int(xs[-1])
+    x0, y0 = max(bx0 - _SRC_PAD, 0), max(by0 - _SRC_PAD, 0)
+    x1, y1 = min(bx1 + _SRC_PAD + 1, W), min(by1 + _SRC_PAD + 1, H)
+    return x0, y0, x1, y1, (bx0, by0, bx1, by1)
 
 
 def source_split_dir(ctx, root: str | Path | None = None) -> Path:

@@ -26,13 +26,13 @@ import numpy as np
 import trimesh
 
 from ..bop.layout import refuse_linked_folder
-from ..config.pipeline import ConfigError, PipelineConfig, distractor_folder
+from ..config.pipeline import PipelineConfig, distractor_folder
 from ..config.splits import SPLITS
 from ..frame import Frame, Instance
 from ..geometry import bbox_obj, project_points
 from ..models.mesh import load_mesh
 from ..scene import physics
-from ..scene.distractors import mesh_files
+from ..scene.distractors import folder_mesh_files, mesh_files
 from ..scene.physics_scene import Distractor, PhysicsScene, check_bin, sample_camera, simulate_scene, view_cone_deg
 from .context import GenContext
 from .lighting import sample_lighting, sample_material
@@ -155,9 +155,8 @@ def check_physics_inputs(cfg: PipelineConfig, meshes: dict) -> None:
     radii = {f"object {oid}": float(np.linalg.norm(m.vertices, axis=1).max()) for oid, m in meshes.items()}
     if folder is None:
         radii["a distractor"] = float(p.distractors.size_mm[1]) / 2
-    elif not folder.is_dir() or not mesh_files(folder):
-        raise ConfigError(f"'train_physics.distractors.source': {folder}: "
-                          f"{'no .ply or .obj mesh in the folder' if folder.is_dir() else 'folder not found'}")
+    else:
+        folder_mesh_files(folder, "train_physics.distractors.source")
     check_bin(p, radii)
 
 

@@ -141,7 +141,7 @@ def _make_folder(out: Path) -> None:
 
 #: keys of a split's section added after datagen first wrote that section: a dataset.yaml without one (an older
 #: datagen's) was made as the key's default makes it
-ADDED_KEYS = ("test.kind", "val.kind")
+ADDED_KEYS = ("test.kind", "val.kind", "train_fuse.mesh_distractors")
 
 
 def _fill_added_keys(old_cfg: dict, new: dict) -> None:

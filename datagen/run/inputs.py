@@ -66,6 +66,10 @@ def input_digests(cfg: PipelineConfig) -> dict[str, str]:
     if folder is not None and makes_physics_scenes(cfg):
         for f in (mesh_files(folder) if folder.is_dir() else []):
             out[f"train_physics.distractors.source {f}"] = _file_digest(f)
+    folder = distractor_folder(cfg, "train_fuse")
+    if folder is not None and cfg.train_fuse.count and cfg.train_fuse.mesh_distractors.count[1] > 0:
+        for f in (mesh_files(folder) if folder.is_dir() else []):
+            out[f"train_fuse.mesh_distractors.source {f}"] = _file_digest(f)
     if cfg.train_fuse.count and not cfg.train_fuse.reads_dataset:
         fuse_src = resolve_path(cfg, cfg.train_fuse.source)
         if fuse_src.is_dir():

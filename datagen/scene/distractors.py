@@ -15,7 +15,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-__all__ = ["SHAPES", "procedural_distractor", "mesh_files", "MESH_SUFFIXES"]
+from ..config.pipeline import ConfigError
+
+__all__ = ["SHAPES", "procedural_distractor", "mesh_files", "folder_mesh_files", "MESH_SUFFIXES"]
 
 SHAPES = ("box", "cylinder", "capsule", "sphere")
 MESH_SUFFIXES = (".ply", ".obj")
@@ -26,6 +28,16 @@ def mesh_files(folder: str | Path) -> list[Path]:
     folder = Path(folder)
     return sorted((p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in MESH_SUFFIXES),
                   key=lambda p: p.relative_to(folder).as_posix())
+
+
+def folder_mesh_files(folder: Path, key: str) -> list[Path]:
+    """:func:`mesh_files` of a distractor folder named by the setting ``key``; a missing folder or one without
+    a mesh is a :class:`ConfigError` (one line)."""
+    files = mesh_files(folder) if folder.is_dir() else []
+    if not files:
+        raise ConfigError(f"'{key}': {folder}: "
+                          f"{'no .ply or .obj mesh in the folder' if folder.is_dir() else 'folder not found'}")
+    return files
 
 
 def _box(extents: np.ndarray) -> trimesh.Trimesh:
