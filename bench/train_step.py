@@ -3,12 +3,13 @@ accuracy bench's sizes, eager fp32 NCHW, eager fp32 channels_last and compiled f
 batch, and the trainer itself (data loading, augmentation, the field target and logging included) with the
 pipeline's settings and with each loader choice, all with the speed-up over eager fp32 in the same run.
 
-    python bench/train_step.py [--sizes demo accuracy] [--steps 8] [--trainer-steps 30] [--no-compile]
+    python bench/train_step.py [--sizes demo accuracy] [--steps 8] [--trainer-steps 30] [--no-compile] [--data DIR]
     python bench/train_step.py --precisions      # also bf16 (CPUs with bf16 units, GPUs) and fp16 (GPUs)
 
 Fixed-batch rows: ``--steps`` timed steps (the median) after two warm-up steps; the compiled row also prints
 its warm-up (the first two steps, where torch.compile builds its kernels). Trainer rows: ``innovcnn.train``
-on a small synthetic 640x480 JPEG dataset (tests/bop_fixture.py) for ``--trainer-steps`` steps with
+on a small synthetic 640x480 JPEG dataset (tests/bop_fixture.py), or with ``--data DIR`` on a generated
+dataset's object 1 and the pipeline's splits (e.g. the demo's), for ``--trainer-steps`` steps with
 ``log_every: 1``; ms per step is the training clock between step 6 and the last (validation off), and "waits
 for data" is the part of it the step spent waiting for its batch. Every row uses the threads the trainer's
 ``num_threads: 0`` gives (the cores less the loader's workers). The budget unit is the fixed-batch eager fp32
@@ -88,10 +89,11 @@ def fixed_batch_ms(kind, B, H, W, width, prec, compiled, steps, dev, K=9):
     return 1000.0 * times[len(times) // 2], warm
 
 
-def trainer_ms(data: Path, tc, steps: int, dev: str) -> dict:
-    """The trainer's ms per step (and ms a step waited for data) between step 6 and step ``steps``."""
-    tc = dataclasses.replace(tc, max_steps=steps, log_every=1, val_every=0, val_every_steps=0, splits=["train_render"],
-                             train_sources=[], epochs=10_000)
+def trainer_ms(data: Path, tc, steps: int, dev: str, real: bool = False) -> dict:
+    """The trainer's ms per step (and ms a step waited for data) between step 6 and step ``steps``; ``real``:
+    ``data`` is a generated dataset (the pipeline's splits), else the synthetic train_render split."""
+    tc = dataclasses.replace(tc, max_steps=steps, log_every=1, val_every=0, val_every_steps=0, train_sources=[],
+                             epochs=10_000, **({} if real else {"splits": ["train_render"]}))
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
         s = train("pvnet", data, out, 1, tc, progress=False, device=dev)
@@ -104,6 +106,21 @@ def trainer_ms(data: Path, tc, steps: int, dev: str) -> dict:
             "threads": s["threads"], "first_steps_s": a["train_s"], "wall_s": wall}
 
 
+def _trainer_variants(pv, dev, compile_rows: bool) -> list:
+    """(name, settings changed) of the trainer rows: the pipeline's settings, then each loader choice and the
+    other compile setting."""
+    variants: list = [("trainer, the pipeline's settings (the default)", {})]
+    if pv.num_workers == 0:
+        variants.append(("trainer, loading in the step", {"prefetch": 0}) if pv.prefetch else
+                        ("trainer, a prefetch thread", {"prefetch": 1}))
+    for w in (0, 1):
+        if w != pv.num_workers:
+            variants.append((f"trainer, num_workers {w}", {"num_workers": w}))
+    if compile_rows:
+        variants.append((f"trainer, compile {not pv.compile}", {"compile": not pv.compile}))
+    return variants
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -111,6 +128,8 @@ def main():
     ap.add_argument("--steps", type=int, default=8, help="timed fixed-batch steps per row (the median)")
     ap.add_argument("--trainer-steps", type=int, default=30)
     ap.add_argument("--no-compile", action="store_true", help="leave out the compiled rows")
+    ap.add_argument("--data", default=None, help="a generated dataset (object 1) for the trainer rows instead of "
+                    "the synthetic 64-image split, e.g. the demo's out/demo")
     ap.add_argument("--precisions", action="store_true", help="also every precision the device has, both models")
     args = ap.parse_args()
     dev = torch.device(args.device)
@@ -123,8 +142,11 @@ def main():
     else:
         print(f"device: {torch.cuda.get_device_name(dev)} (the budget unit is a CPU measure)", flush=True)
     tmp = tempfile.TemporaryDirectory()
-    data = Path(tmp.name) / "data"
-    write_tiny_bop(data, n_images=64, split="train_render", seed=1, size=(480, 640))
+    if args.data:
+        data = Path(args.data)
+    else:
+        data = Path(tmp.name) / "data"
+        write_tiny_bop(data, n_images=64, split="train_render", seed=1, size=(480, 640))
     print("\n| size | step | threads | ms per step | waits for data ms | speed-up over eager fp32 NCHW | "
           "over eager fp32 channels_last | compile warm-up s |\n|---|---|---|---|---|---|---|---|", flush=True)
     measured = {}
@@ -155,18 +177,9 @@ def main():
         if not args.no_compile:
             ms, warm = fixed_batch_ms("pvnet", B, H, W, width, fp32_cl, True, args.steps, dev)
             row("compiled fp32 channels_last, fixed batch", ms, threads, warm=f"{warm:.0f}")
-        variants = [("trainer, the pipeline's settings (the default)", {})]
-        if pv.num_workers == 0:
-            variants.append(("trainer, loading in the step", {"prefetch": 0}) if pv.prefetch else
-                            ("trainer, a prefetch thread", {"prefetch": 1}))
-        for w in (0, 1):
-            if w != pv.num_workers:
-                variants.append((f"trainer, num_workers {w}", {"num_workers": w}))
-        if not args.no_compile:
-            variants.append((f"trainer, compile {not pv.compile}", {"compile": not pv.compile}))
-        for name, over in variants:
+        for name, over in _trainer_variants(pv, dev, not args.no_compile):
             tc = dataclasses.replace(pv, **over)
-            r = trainer_ms(data, tc, args.trainer_steps, args.device)
+            r = trainer_ms(data, tc, args.trainer_steps, args.device, real=bool(args.data))
             row(f"{name}: workers {tc.num_workers}, prefetch {tc.prefetch}, compile {tc.compile}, {tc.precision}",
                 r["ms"], r["threads"],
                 wait=f"{r['wait_ms']:.0f}", warm=f"{r['first_steps_s']:.0f} (6 steps)" if tc.compile else "")
