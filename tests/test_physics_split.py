@@ -6,7 +6,8 @@ written poses, cam_R_w2c / cam_t_w2c and the models' PLY files, never the simula
   decompositions, each within about 1.5 mm of its mesh); no pair overlaps deeper than 2 mm
   (tests/physics_reference.py: winding numbers and point-triangle distances).
 - Masks and depth against tests/raster_reference.py (a numpy z-buffer of the PLYs) with the ground plane as an
-  occluder computed from the camera pose (the ray's intersection with z = 0), to the tolerances of
+  occluder computed from the camera pose (the ray's intersection with z = 0): full and visible masks pixel-exact
+  but for at most 2 pixels (centres on a triangle's edge; at least 3 in 4 masks exact), depth to the tolerances of
   tests/test_depth_truth.py; the depth where no object is drawn is the plane's.
 - The same bytes with 1 and 2 workers and after kill -9 + --resume (scene_physics.json's ``wall_s``, a timing,
   aside); distractors have no scene_gt row and occlude; bad settings are one-line errors; test / val of kind
@@ -202,6 +203,7 @@ def test_masks_and_depth_match_a_reference_with_the_plane(drop):
     models = _models(drop)
     W, H = CAM["width"], CAM["height"]
     n = 0
+    exact = 0
     for scene, im, _insts, depth, refs, zs, fulls, viss in _reference_views(drop, models):
         info = json.loads((scene / "scene_gt_info.json").read_text())
         owner, nearest = zs.argmin(0), zs.min(0)
@@ -214,12 +216,13 @@ def test_masks_and_depth_match_a_reference_with_the_plane(drop):
         for j, ((mask, _), full, vis) in enumerate(zip(refs, fulls, viss)):
             ref_vis = (owner == j) & np.isfinite(nearest)
             assert mask.sum() > 300
-            assert (full & mask).sum() / (full | mask).sum() >= 0.97
-            assert (vis & ref_vis).sum() / max((vis | ref_vis).sum(), 1) >= 0.95 or (vis ^ ref_vis).sum() <= 6
+            # pixel-exact but for pixel centres on a triangle's edge, where GL and the reference may differ
+            assert (full ^ mask).sum() <= 2 and (vis ^ ref_vis).sum() <= 2, ((full ^ mask).sum(), (vis ^ ref_vis).sum())
+            exact += int(not (full ^ mask).any() and not (vis ^ ref_vis).any())
             e = info[str(im)][j]
             assert e["px_count_all"] == full.sum() and e["px_count_visib"] == vis.sum()
             n += 1
-    assert n == 18 * 3
+    assert n == 18 * 3 and exact >= 0.75 * n, exact
 
 
 def _files(root: Path) -> dict:
