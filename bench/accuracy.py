@@ -1,7 +1,7 @@
 """PVNet alone against PVNet + Innovation CNN on the `test` split of a generated set of the demo objects.
 
     python bench/accuracy.py [--pipeline pipelines/accuracy.yaml] [--device cpu|cuda] [--study RUNS ...]
-    python bench/accuracy.py --study-only RUNS_A RUNS_B ...      # the study table of recipes trained side by side
+    python bench/accuracy.py --study-only RUNS_A RUNS_B ... [--step-units U_A U_B ...]   # the study table
 
 Runs the pipeline's stages (generate, train PVNet, train the Innovation CNN, evaluate; each resumes) and prints,
 for PVNet and PVNet + Innovation on `test`: ADD(-S) at 0.1 d, the AUC of ADD(-S) over 0 .. 0.5 d, 2D projection
@@ -14,7 +14,9 @@ CPU); the val curve is also drawn, against units, in ``RUNS/report/val_curve.png
 
 ``--study``: runs folders of other recipes (each trained with ``innovcnn train`` on the same data, for the same
 budget): their val records side by side and ranked by val AUC at the training time they all reached (equal
-budget where a step costs differently; the learning-efficiency study; ``--study-only`` prints just that).
+budget where a step costs differently; the learning-efficiency study; ``--study-only`` prints just that, and
+with ``--step-units`` (each recipe's measured cost of a step in units) it compares them at equal steps x cost,
+which is what recipes trained side by side on a shared machine need: their minutes say little).
 """
 from __future__ import annotations
 
@@ -67,10 +69,14 @@ def _recipe(runs: Path) -> dict:
         return {}
 
 
-def study_table(run_folders: list, unit_ms: float | None) -> list[str]:
+def study_table(run_folders: list, unit_ms: float | None, step_units: list | None = None) -> list[str]:
     """The learning-efficiency study: every recipe's val records (PVNet, object 1) as rows, with the settings
-    that differ, then the ranking by val AUC at equal budget (the training time every recipe reached)."""
+    that differ, then the ranking by val AUC at equal budget. The budget of a record is its step times the
+    recipe's measured cost of a step in units (``step_units``, one per runs folder: recipes trained side by
+    side on a shared machine, whose minutes say little), else its training minutes (in units where ``unit_ms``
+    is known); recipes are compared at the budget every recipe reached, within 2%."""
     curves = {str(r): val_curve(Path(r) / "pvnet" / "obj_000001" / "metrics.jsonl") for r in run_folders}
+    cost = dict(zip((str(r) for r in run_folders), step_units)) if step_units else {}
     curves = {k: v for k, v in curves.items() if v}
     if not curves:
         return ["(no val records in the study's runs)"]
@@ -80,19 +86,29 @@ def study_table(run_folders: list, unit_ms: float | None) -> list[str]:
     cols = ["recipe", *differ, "step", "minutes", "units", "val AUC", "val ADD(-S) %", "median ADD(-S) / d",
             "median kpt px"]
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+
+    def budget(k: str, r: dict) -> float | None:
+        if k in cost:
+            return r["step"] * float(cost[k])
+        return 60000.0 * r["minutes"] / unit_ms if unit_ms else None
+
     for k, curve in curves.items():
         cells = "".join(f"{json.dumps(recipes[k].get(d))} | " for d in differ)
         for r in curve:
-            units = f"{60000.0 * r['minutes'] / unit_ms:,.0f}" if unit_ms else "-"
+            b = budget(k, r)
+            units = f"{b:,.0f}" if b is not None else "-"
             out.append(f"| {Path(k).name} | {cells}{r['step']} | {r['minutes']:.1f} | {units} | "
                        f"{_f(r.get('auc'), 3)} | {_f(r.get('add_s'), 1)} | {_f(r.get('median_add_d'), 3)} | "
                        f"{_f(r.get('median_kpt_err'), 1)} |")
-    # equal budget: the training time every recipe reached (recipes differ in the cost of a step)
-    common = min(max(r["minutes"] for r in c) for c in curves.values()) + 1e-6
-    at = {k: max((r for r in c if r["minutes"] <= common), key=lambda r: r["minutes"], default=None)
-          for k, c in curves.items()}
+    # equal budget: what every recipe reached (recipes differ in the cost of a step), within 2%
+    measure = {k: [(budget(k, r) if budget(k, r) is not None else r["minutes"], r) for r in c]
+               for k, c in curves.items()}
+    common = min(max(b for b, _ in m) for m in measure.values()) * 1.02
+    at = {k: max(((b, r) for b, r in m if b <= common), key=lambda br: br[0], default=(None, None))[1]
+          for k, m in measure.items()}
     ranked = sorted((k for k in at if at[k]), key=lambda k: -(at[k].get("auc") or 0.0))
-    out += ["", f"Ranked by val AUC at the last record within {common:.1f} training minutes (the budget every "
+    what = "units" if cost or unit_ms else "training minutes"
+    out += ["", f"Ranked by val AUC at the last record within {common / 1.02:,.1f} {what} (+2%; the budget every "
             f"recipe reached): " + ", ".join(f"{Path(k).name} {at[k].get('auc', float('nan')):.3f} (step "
                                              f"{at[k]['step']})" for k in ranked)]
     return out
@@ -129,11 +145,16 @@ def main():
     ap.add_argument("--val-images", type=int, default=100)
     ap.add_argument("--study", nargs="*", default=[], help="runs folders of other recipes, for the study table")
     ap.add_argument("--study-only", nargs="+", default=None, help="print the study table of these runs folders")
+    ap.add_argument("--step-units", type=float, nargs="+", default=None,
+                    help="with --study-only: each runs folder's measured cost of a training step in budget units "
+                         "(the budget of a record is then its step times that)")
     args = ap.parse_args()
     setup_logging(-1)
     if args.study_only:
         unit = read_unit(args.study_only[0])
-        print("\n".join(study_table(args.study_only, unit["unit_ms"] if unit else None)))
+        if args.step_units and len(args.step_units) != len(args.study_only):
+            ap.error(f"--step-units: {len(args.step_units)} values for {len(args.study_only)} runs folders")
+        print("\n".join(study_table(args.study_only, unit["unit_ms"] if unit else None, args.step_units)))
         return
     cfg = load_pipeline(args.pipeline)
     pv, inn, ev = load_sections(cfg, args.pipeline)
