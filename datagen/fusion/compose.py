@@ -15,11 +15,12 @@ Units: millimetres for poses, pixels for images.
 Per image (:func:`fused_frame`): a background; every object of the set at most once (by default all of them,
 as in PVNet), plus optional unannotated distractor cut-outs: objects of the source split that the pipeline
 does not have (``distractors``), and renders of distractor meshes (``mesh_distractors``: procedural shapes or
-a folder of meshes, :mod:`datagen.fusion.mesh_cutouts`). Instances are pasted far to near (by t_new z, largest first). The full mask of an instance is
-its warped cut-out mask (within the image); its visible mask is the full mask minus the union of the full
-masks of every instance pasted over it, exactly. Placements are drawn first (only masks are warped), every
-annotated instance is checked (truncation, visible fraction) and a failing one is redrawn alone while all
-are rechecked, then the images are warped, photometrically varied and blended in. Fused frames have no depth.
+a folder of meshes, :mod:`datagen.fusion.mesh_cutouts`). Instances are pasted far to near (by t_new z,
+largest first). The full mask of an instance is its warped cut-out mask (within the image); its visible
+mask is the full mask minus the union of the full masks of every instance pasted over it, exactly. Placements
+are drawn first (only masks are warped), every annotated instance is checked (truncation, visible fraction)
+and a failing one is redrawn alone while all are rechecked, then the images are warped, photometrically
+varied and blended in. Fused frames have no depth.
 
 Blending (``train_fuse.blending``, one mode drawn per image, :data:`BLEND_MODES`):
 

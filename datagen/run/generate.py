@@ -276,8 +276,9 @@ def _preflight(cfg: PipelineConfig, ctx) -> None:
     """Settings that cannot work, caught in the parent before anything is written: a shard plan too large to
     hold (:func:`datagen.config.validation.check_plan_size`, for a config built in code: planning it would fill the
     memory first), a missing fusion source, and a pose sampler that finds no acceptable pose (e.g. a mesh 1000
-    times too large for its ``units``), and a physics split's distractor folder and bin (which need the meshes:
-    :func:`datagen.render.physics_scenes.check_physics_inputs`). The other settings were checked at load
+    times too large for its ``units``), a physics split's distractor folder and bin (which need the meshes:
+    :func:`datagen.render.physics_scenes.check_physics_inputs`) and the fused images' distractor folder
+    (``train_fuse.mesh_distractors.source``). The other settings were checked at load
     (:mod:`datagen.config.validation`)."""
     from ..render.physics_scenes import check_physics_inputs
     from ..scene.poses import PoseSamplingError
