@@ -1,12 +1,13 @@
 """Distractor cut-outs rendered from meshes, for fused images (``train_fuse.mesh_distractors``).
 
 A process renders the pool once (:func:`mesh_distractor_pool`): ``pool`` distractors, each a procedural shape
-(:func:`datagen.scene.distractors.procedural_distractor`) or a mesh of the configured folder, at a uniform
-random rotation, its origin on the optical axis at a depth drawn from ``poses.distance_mm``, randomly lit and
-coloured as the rendered split is, alone over black. Entry k draws everything from
-``default_rng([seed, 0, train_fuse's split code, POOL_STREAM, k])``, so every worker renders the same pool and
-a fused image's bytes do not depend on the worker that made it. An entry whose silhouette touches the image
-border (a large shape close to the camera) is left out, so no cut-out is clipped.
+(:func:`datagen.scene.distractors.procedural_distractor`) or a mesh of the configured folder, at a random
+rotation (axis uniform on the sphere, angle uniform in [0, 180] degrees), its origin on the optical axis at a
+depth drawn from ``poses.distance_mm``, randomly lit and coloured as the rendered split is, alone over black.
+Entry k draws everything from ``default_rng([seed, 0, train_fuse's split code, POOL_STREAM, k])``, so every
+worker renders the same pool and a fused image's bytes do not depend on the worker that made it. An entry
+whose silhouette touches the image border (a large shape close to the camera) is left out, so no cut-out is
+clipped.
 
 Each entry is a :class:`datagen.fusion.source.SourceInstance` of object id 0 (no pipeline object has it) with
 its crop pinned in the fusion pool, so placement moves it by an exact camera rotation like any cut-out; it is
