@@ -101,7 +101,7 @@ def study_table(run_folders: list, unit_ms: float | None, step_units: list | Non
                        f"{_f(r.get('auc'), 3)} | {_f(r.get('add_s'), 1)} | {_f(r.get('median_add_d'), 3)} | "
                        f"{_f(r.get('median_kpt_err'), 1)} |")
     # equal budget: what every recipe reached (recipes differ in the cost of a step), within 2%
-    measure = {k: [(budget(k, r) if budget(k, r) is not None else r["minutes"], r) for r in c]
+    measure = {k: [(b if (b := budget(k, r)) is not None else r["minutes"], r) for r in c]
                for k, c in curves.items()}
     common = min(max(b for b, _ in m) for m in measure.values()) * 1.02
     at = {k: max(((b, r) for b, r in m if b <= common), key=lambda br: br[0], default=(None, None))[1]

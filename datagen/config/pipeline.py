@@ -195,6 +195,11 @@ class MeshDistractorConfig(DistractorConfig):
     count: list = field(default_factory=lambda: [0, 0])
     pool: int = 64
 
+    @property
+    def on(self) -> bool:
+        """Whether an image may paste one (``count`` max above 0)."""
+        return int(self.count[1]) > 0
+
 
 @dataclass
 class ViewConfig:
@@ -257,6 +262,11 @@ class FuseConfig:
     hue_deg: float = 8.0
     noise_std: float = 4.0
     instances_per_image: list = field(default_factory=lambda: [0, 0])  # [min, max]; 0: all objects once
+
+    @property
+    def pastes_mesh_distractors(self) -> bool:
+        """Whether fused images are made and paste rendered distractor meshes (``mesh_distractors.on``)."""
+        return self.count > 0 and self.mesh_distractors.on
 
     @property
     def reads_dataset(self) -> bool:
@@ -483,11 +493,20 @@ def is_procedural(spec: str) -> bool:
     return spec.strip().lower() == "procedural"
 
 
+#: the section's setting of distractor meshes, per split that has one
+DISTRACTOR_SETTINGS = {"train_physics": "distractors", "train_fuse": "mesh_distractors"}
+
+
+def distractor_source_key(split: str) -> str:
+    """The dotted key of a split's distractor source (``train_fuse.mesh_distractors.source``), for messages."""
+    return f"{split}.{DISTRACTOR_SETTINGS[split]}.source"
+
+
 def distractor_folder(cfg: PipelineConfig, split: str = "train_physics") -> Path | None:
     """The folder of distractor meshes of the physics scenes (``split`` train_physics) or of the fused images
     (train_fuse, its ``mesh_distractors``), relative to the pipeline file's folder; None for procedural
     distractors."""
-    d = cfg.train_physics.distractors if split == "train_physics" else cfg.train_fuse.mesh_distractors
+    d = getattr(getattr(cfg, split), DISTRACTOR_SETTINGS[split])
     return None if is_procedural(d.source) else resolve_path(cfg, d.source)
 
 

@@ -167,9 +167,9 @@ def fuse(ctx, rng: np.random.Generator, root: str | Path | None = None) -> Fused
     for _ in range(fc.distractors):
         sources.append(pool.distractors[int(rng.integers(len(pool.distractors)))])
         annotated.append(False)
-    lo, hi = (int(v) for v in fc.mesh_distractors.count)
-    if hi > 0:                          # drawn only when on, so that other settings keep their images
+    if fc.mesh_distractors.on:          # drawn only when on, so that other settings keep their images
         rendered = mesh_distractor_pool(ctx, pool)
+        lo, hi = (int(v) for v in fc.mesh_distractors.count)
         for _ in range(int(rng.integers(lo, hi + 1))):
             sources.append(rendered[int(rng.integers(len(rendered)))])
             annotated.append(False)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config.pipeline import distractor_folder
+from ..config.pipeline import distractor_folder, distractor_source_key
 from ..config.splits import SPLITS
 from ..models.mesh import load_mesh
 from ..render.lighting import sample_lighting, sample_material
@@ -45,7 +45,7 @@ def _folder_meshes(ctx) -> list | None:
     folder = distractor_folder(ctx.cfg, "train_fuse")
     if folder is None:
         return None
-    return [load_mesh(f, units="mm").render for f in folder_mesh_files(folder, "train_fuse.mesh_distractors.source")]
+    return [load_mesh(f, units="mm").render for f in folder_mesh_files(folder, distractor_source_key("train_fuse"))]
 
 
 def mesh_distractor_pool(ctx, pool: SourcePool) -> list[SourceInstance]:

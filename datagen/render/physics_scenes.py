@@ -26,7 +26,7 @@ import numpy as np
 import trimesh
 
 from ..bop.layout import refuse_linked_folder
-from ..config.pipeline import PipelineConfig, distractor_folder
+from ..config.pipeline import PipelineConfig, distractor_folder, distractor_source_key
 from ..config.splits import SPLITS
 from ..frame import Frame, Instance
 from ..geometry import bbox_obj, project_points
@@ -156,7 +156,7 @@ def check_physics_inputs(cfg: PipelineConfig, meshes: dict) -> None:
     if folder is None:
         radii["a distractor"] = float(p.distractors.size_mm[1]) / 2
     else:
-        folder_mesh_files(folder, "train_physics.distractors.source")
+        folder_mesh_files(folder, distractor_source_key("train_physics"))
     check_bin(p, radii)
 
 

@@ -70,7 +70,7 @@ from pathlib import Path
 import numpy as np
 
 from ..bop.runlock import RUN_FILE, GenerationError, claim_run, io_error, refuse_if_in_use, release_run
-from ..config.pipeline import ConfigError, PipelineConfig, distractor_folder, resolve_path
+from ..config.pipeline import ConfigError, PipelineConfig, distractor_folder, distractor_source_key, resolve_path
 from ..config.splits import FUSE, PHASES, RENDER, SPLITS, makes_physics_scenes
 from ..config.validation import check_plan_size
 from ..render.context import get_context
@@ -290,8 +290,8 @@ def _preflight(cfg: PipelineConfig, ctx) -> None:
         raise ConfigError(f"'train_fuse.source': {resolve_path(cfg, cfg.train_fuse.source)}: BOP split "
                           f"folder not found")
     folder = distractor_folder(cfg, "train_fuse")
-    if cfg.train_fuse.count and cfg.train_fuse.mesh_distractors.count[1] > 0 and folder is not None:
-        folder_mesh_files(folder, "train_fuse.mesh_distractors.source")
+    if cfg.train_fuse.pastes_mesh_distractors and folder is not None:
+        folder_mesh_files(folder, distractor_source_key("train_fuse"))
     if not any(s.count(cfg) for s in SPLITS.values() if s.phase == RENDER):     # no split samples poses
         return
     for i, o in enumerate(cfg.objects):

@@ -13,7 +13,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from ..config.pipeline import PipelineConfig, distractor_folder, is_procedural, resolve_path
+from ..config.pipeline import PipelineConfig, distractor_folder, distractor_source_key, is_procedural, resolve_path
 from ..config.splits import makes_physics_scenes
 from ..models.mesh import mesh_input_files
 from ..scene import backgrounds as bgmod
@@ -62,14 +62,12 @@ def input_digests(cfg: PipelineConfig) -> dict[str, str]:
         p = resolve_path(cfg, cfg.poses.scene_gt)
         if p.is_file():
             out[f"poses.scene_gt {p}"] = _file_digest(p)
-    folder = distractor_folder(cfg)
-    if folder is not None and makes_physics_scenes(cfg):
-        for f in (mesh_files(folder) if folder.is_dir() else []):
-            out[f"train_physics.distractors.source {f}"] = _file_digest(f)
-    folder = distractor_folder(cfg, "train_fuse")
-    if folder is not None and cfg.train_fuse.count and cfg.train_fuse.mesh_distractors.count[1] > 0:
-        for f in (mesh_files(folder) if folder.is_dir() else []):
-            out[f"train_fuse.mesh_distractors.source {f}"] = _file_digest(f)
+    for split, used in (("train_physics", makes_physics_scenes(cfg)),
+                        ("train_fuse", cfg.train_fuse.pastes_mesh_distractors)):
+        folder = distractor_folder(cfg, split)
+        if folder is not None and used:
+            for f in (mesh_files(folder) if folder.is_dir() else []):
+                out[f"{distractor_source_key(split)} {f}"] = _file_digest(f)
     if cfg.train_fuse.count and not cfg.train_fuse.reads_dataset:
         fuse_src = resolve_path(cfg, cfg.train_fuse.source)
         if fuse_src.is_dir():
