@@ -78,11 +78,12 @@ def check_bin(p: PhysicsConfig, radii: dict, where: str = "<config>") -> None:
 
 def view_cone_deg(K: np.ndarray, width: int, height: int) -> float:
     """The half-angle (degrees) of the largest cone about the optical axis that the image holds: the smallest
-    angle from the principal point to an image edge (pixel centres at integers, the image spanning -0.5 ..
-    width - 0.5)."""
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    return float(np.degrees(min(np.arctan((cx + 0.5) / fx), np.arctan((width - 0.5 - cx) / fx),
-                                np.arctan((cy + 0.5) / fy), np.arctan((height - 0.5 - cy) / fy))))
+    angle from the optical axis to the plane that each image edge back-projects to (pixel centres at
+    integers, the image spanning -0.5 .. width - 0.5; K (3, 3) with its skew)."""
+    edges = np.array([[1.0, 0.0, 0.5], [-1.0, 0.0, width - 0.5],          # image lines l . (u, v, 1) = 0
+                      [0.0, 1.0, 0.5], [0.0, -1.0, height - 0.5]])
+    normals = edges @ np.asarray(K, np.float64)                            # the planes' normals: K^T l
+    return float(np.degrees(np.min(np.arctan2(np.abs(normals[:, 2]), np.hypot(normals[:, 0], normals[:, 1])))))
 
 
 def views_see(points_w: np.ndarray, centroid: np.ndarray, cam: ViewConfig, cone_deg: float) -> tuple[bool, float]:
@@ -109,7 +110,9 @@ def _inside(points_w: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray | 
     if K is None or size is None:
         raise ValueError("sample_camera: points_w needs K and size")
     pc = points_w @ R.T + t
-    uv = pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    xy = pc[:, :2] / pc[:, 2:3]
+    uv = xy * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    uv[:, 0] += K[0, 1] * xy[:, 1]                                         # the skew
     return bool((pc[:, 2] > 0).all() and (uv >= -0.5).all() and (uv[:, 0] <= size[0] - 0.5).all()
                 and (uv[:, 1] <= size[1] - 0.5).all())
 
