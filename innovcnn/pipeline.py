@@ -25,7 +25,7 @@ from datagen.config.pipeline import PipelineConfig, to_dict
 
 from .config import Sections, load_sections
 from .errors import EvaluationError, TrainError
-from .nets.checkpoints import config_differences, data_digest, file_digest, run_dir, run_lock
+from .nets.checkpoints import config_differences, data_matches, file_digest, run_dir, run_lock
 from .train.loop import train
 
 log = logging.getLogger(__name__)
@@ -133,7 +133,7 @@ def check_run_matches(rdir: Path, tc, data: Path, pvnet_ckpt: Path | None = None
     if not isinstance(rec, dict) or not isinstance(rec.get("train"), dict):
         raise TrainError(f"{cfg_file}: not a run's settings (no 'train' mapping); pass --restart to train again")
     diff = config_differences(rec["train"], to_dict(tc))
-    if rec.get("data_digest") not in (None, data_digest(data)):
+    if not data_matches(rec.get("data_digest"), data):
         diff.append("the data (dataset.yaml changed)")
     if pvnet_ckpt is not None:
         now = file_digest(pvnet_ckpt) if Path(pvnet_ckpt).is_file() else None

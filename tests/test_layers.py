@@ -20,7 +20,7 @@ LAYERS = {
         ("core", ["geometry", "frame", "targets", "keypoints"]),
         ("bop", ["bop", "bop.format", "bop.files", "bop.png", "bop.writer", "bop.integrity", "bop.layout",
                  "bop.runlock"]),
-        ("config", ["config", "config.pipeline", "config.validation", "config.splits"]),
+        ("config", ["config", "config.pipeline", "config.validation", "config.splits", "config.content"]),
         ("models", ["models", "models.mesh", "models.model_files", "models.assets"]),
         ("scene", ["scene", "scene.poses", "scene.backgrounds", "scene.physics", "scene.distractors",
                    "scene.physics_scene"]),

@@ -112,3 +112,58 @@ def test_the_data_digest_ignores_the_training_sections(tmp_path):
     assert digest(poses={"distance_mm": [300, 400]}, innov={"T": 3}, generate={"workers": 8}) == base
     assert digest(poses={"distance_mm": [300, 500]}, pvnet={"max_steps": 9000}) != base
     assert digest(poses={"distance_mm": [300, 400]}, generate={"jpeg_quality": 80}) != base
+
+
+def _older_datagen_config() -> tuple[dict, dict]:
+    """(the config a newer datagen writes into dataset.yaml, the same dataset's config as an older datagen wrote
+    it: without the keys of ADDED_KEYS and without the physics split's section)."""
+    import copy
+
+    from datagen.config.pipeline import PipelineConfig, to_dict
+    new = to_dict(PipelineConfig(objects=[]))
+    new["train_render"]["count"], new["test"]["count"] = 50, 10
+    old = copy.deepcopy(new)
+    del old["test"]["kind"], old["val"]["kind"], old["train_fuse"]["mesh_distractors"], old["train_physics"]
+    return new, old
+
+
+def test_a_dataset_rewritten_by_a_newer_datagen_keeps_its_digest(tmp_path):
+    """A dataset resumed by a newer datagen gets the keys added since at their defaults (and the sections of
+    splits added since) in its dataset.yaml; its images are the same, so is its digest. A key away from its
+    default, or a split that makes images, is other data."""
+    from innovcnn.nets.checkpoints import data_digest
+
+    def digest(config):
+        (tmp_path / "dataset.yaml").write_text(yaml.safe_dump({"seed": 1, "inputs": {"a": "x"}, "config": config}))
+        return data_digest(tmp_path)
+    new, old = _older_datagen_config()
+    assert digest(new) == digest(old)
+    changed = [("train_fuse", "mesh_distractors", {**new["train_fuse"]["mesh_distractors"], "count": [1, 2]}),
+               ("test", "kind", "physics"), ("train_physics", "count", 25)]
+    for section, key, value in changed:
+        assert digest({**new, section: {**new[section], key: value}}) != digest(old), (section, key)
+    # the physics section is read by a physics test split even where train_physics itself makes no images
+    physics_test = {**new, "test": {**new["test"], "kind": "physics"}}
+    assert digest({**physics_test, "train_physics": {**new["train_physics"], "views": 7}}) != digest(physics_test)
+    # and by nothing when no split makes physics scenes
+    assert digest({**new, "train_physics": {**new["train_physics"], "views": 7}}) == digest(new)
+
+
+def test_runs_stay_valid_after_a_newer_datagen_rewrites_dataset_yaml(setup, capsys):
+    """The run trained on the older dataset.yaml is reused after the rewrite (and was refused before the fix:
+    its digest was taken of the file as it was); a run recorded with the earlier digest is reused too."""
+    data, runs, pipeline = setup
+    new, old = _older_datagen_config()
+    (data / "dataset.yaml").write_text(yaml.safe_dump({"seed": 1, "config": old}))
+    assert _train(pipeline(), runs) == 0
+    (data / "dataset.yaml").write_text(yaml.safe_dump({"seed": 1, "config": new}))
+    assert _train(pipeline(), runs) == 0, capsys.readouterr().err
+    cfg_file = runs / "pvnet" / "obj_000001" / "config.yaml"
+    from innovcnn.nets.checkpoints import data_digest
+    rec = yaml.safe_load(cfg_file.read_text())
+    cfg_file.write_text(yaml.safe_dump({**rec, "data_digest": data_digest(data, legacy=True)}))
+    assert _train(pipeline(), runs) == 0, capsys.readouterr().err
+    (data / "dataset.yaml").write_text(yaml.safe_dump({"seed": 1, "config": {**new, "train_physics": {
+        **new["train_physics"], "count": 25}}}))
+    assert _train(pipeline(), runs) != 0
+    assert "the data" in capsys.readouterr().err

@@ -25,6 +25,7 @@ from ..bop.layout import (
     remove_datagen_entries,
 )
 from ..bop.runlock import RUN_FILE, GenerationError
+from ..config.content import ADDED_KEYS
 from ..config.pipeline import PipelineConfig, content_settings, to_dict
 from ..config.splits import SPLITS
 from ..models.model_files import models_info_entry, write_bop_ply
@@ -137,11 +138,6 @@ def _make_folder(out: Path) -> None:
         raise GenerationError(f"{out}: cannot create the output folder ({exc.strerror or exc}"
                               f"{'' if not exc.filename or str(exc.filename) == str(out) else ': ' + str(exc.filename)})"
                               ) from None
-
-
-#: keys of a split's section added after datagen first wrote that section: a dataset.yaml without one (an older
-#: datagen's) was made as the key's default makes it
-ADDED_KEYS = ("test.kind", "val.kind", "train_fuse.mesh_distractors")
 
 
 def _fill_added_keys(old_cfg: dict, new: dict) -> None:

@@ -23,6 +23,7 @@ import torch
 import yaml
 
 from datagen.bop.files import atomic_write_bytes
+from datagen.config.content import lasting_content_settings
 from datagen.config.pipeline import flatten, output_neutral
 
 from ..config import InnovTrainConfig, PVNetTrainConfig
@@ -30,7 +31,7 @@ from ..errors import TrainError
 from .innovation import InnovationCNN
 from .pvnet import PVNet
 
-__all__ = ["CKPT_VERSION", "RUN_NEUTRAL_KEYS", "config_differences", "data_digest", "file_digest", "resolve_device",
+__all__ = ["CKPT_VERSION", "RUN_NEUTRAL_KEYS", "config_differences", "data_digest", "data_matches", "file_digest", "resolve_device",
            "run_dir", "run_lock", "save_checkpoint", "load_checkpoint", "build_model", "model_from_checkpoint"]
 
 
@@ -55,11 +56,13 @@ def config_differences(old: dict, new: dict) -> list[str]:
     return out
 
 
-def data_digest(root: str | Path) -> str | None:
-    """sha1 of what defines a datagen dataset's content in its ``dataset.yaml``: the resolved config less its
-    output-neutral keys (:data:`datagen.config.pipeline.OUTPUT_NEUTRAL_KEYS`: the output path, the worker settings and
-    the training sections, which a later generation with other training settings rewrites), the seed and the
-    input digests (not the package versions); None for a dataset without one (or one that cannot be read)."""
+def data_digest(root: str | Path, legacy: bool = False) -> str | None:
+    """sha1 of what defines a datagen dataset's content in its ``dataset.yaml``: the resolved config's lasting
+    content settings (:func:`datagen.config.content.lasting_content_settings`: less the output-neutral keys,
+    :data:`datagen.config.pipeline.OUTPUT_NEUTRAL_KEYS`, which a later generation with other training settings
+    rewrites, and less what a newer datagen adds to the file without changing a byte), the seed and the input
+    digests (not the package versions); None for a dataset without one (or one that cannot be read).
+    ``legacy``: the digest earlier runs recorded (every content setting of the file as it is)."""
     import hashlib
     p = Path(root) / "dataset.yaml"
     try:
@@ -68,9 +71,19 @@ def data_digest(root: str | Path) -> str | None:
         return None
     if not isinstance(meta, dict):
         return None
-    conf = {k: v for k, v in flatten(meta.get("config") or {}).items() if not output_neutral(k)}
+    config = meta.get("config") or {}
+    if legacy:
+        conf = {k: v for k, v in flatten(config).items() if not output_neutral(k)}
+    else:
+        conf = lasting_content_settings(config if isinstance(config, dict) else {})
     key = {"config": conf, "seed": meta.get("seed"), "inputs": meta.get("inputs")}
     return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def data_matches(recorded: str | None, root: str | Path) -> bool:
+    """Whether a run's recorded data digest is that of the dataset at ``root`` now (as :func:`data_digest`
+    takes it, or as earlier runs took it); True for a run that recorded none."""
+    return recorded is None or recorded in (data_digest(root), data_digest(root, legacy=True))
 
 
 def resolve_device(name: str = "auto") -> torch.device:
