@@ -138,7 +138,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--pipeline", default=str(ROOT / "pipelines" / "accuracy.yaml"))
     ap.add_argument("--device", default=None)
-    ap.add_argument("--alphas", type=float, nargs="+", default=[0.05, 0.1, 0.2],
+    ap.add_argument("--alphas", type=float, nargs="+", default=[0.05, 0.1, 0.2, 0.3, 0.4],
                     help="test-time refinement steps tried on val; the best val AUC is used on test")
     ap.add_argument("--pnps", nargs="+", default=["iterative", "uncertainty"],
                     help="PnP solvers tried on val; the best PVNet val AUC is used on test")

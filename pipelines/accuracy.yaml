@@ -55,7 +55,7 @@ pvnet:
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
   zoom: {prob: 0.7, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
 innov:
-  max_steps: 300
+  max_steps: 1000       # chosen on val against 300: PVNet + Innovation val AUC 0.618 against 0.589 (each at its best alpha)
   batch_size: 16
   lr: 0.001
   lr_schedule: cosine
