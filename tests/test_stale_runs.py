@@ -142,9 +142,12 @@ def test_a_dataset_rewritten_by_a_newer_datagen_keeps_its_digest(tmp_path):
                ("test", "kind", "physics"), ("train_physics", "count", 25)]
     for section, key, value in changed:
         assert digest({**new, section: {**new[section], key: value}}) != digest(old), (section, key)
-    # the physics section is read by a physics test split even where train_physics itself makes no images
+    # the physics section is read by a physics test split even where train_physics itself makes no images, and
+    # not by one with no images
     physics_test = {**new, "test": {**new["test"], "kind": "physics"}}
     assert digest({**physics_test, "train_physics": {**new["train_physics"], "views": 7}}) != digest(physics_test)
+    empty_test = {**physics_test, "test": {**physics_test["test"], "count": 0}}
+    assert digest({**empty_test, "train_physics": {**new["train_physics"], "views": 7}}) == digest(empty_test)
     # and by nothing when no split makes physics scenes
     assert digest({**new, "train_physics": {**new["train_physics"], "views": 7}}) == digest(new)
 

@@ -29,7 +29,7 @@ def lasting_content_settings(config: dict) -> dict:
     has no images (count 0; the physics section only where no split makes physics scenes)."""
     flat = content_settings(config)
     defaults = content_settings(to_dict(PipelineConfig(objects=[])))
-    physics_used = any(flat.get(f"{s}.kind") == PHYSICS for s in ("test", "val"))
+    physics_used = any(flat.get(f"{s}.kind") == PHYSICS and flat.get(f"{s}.count") != 0 for s in ("test", "val"))
     empty = [s for s in SPLITS if flat.get(f"{s}.count") == 0 and not (s == _PHYSICS_SECTION and physics_used)]
     missing = object()
     return {k: v for k, v in flat.items()

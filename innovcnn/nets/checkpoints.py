@@ -31,8 +31,9 @@ from ..errors import TrainError
 from .innovation import InnovationCNN
 from .pvnet import PVNet
 
-__all__ = ["CKPT_VERSION", "RUN_NEUTRAL_KEYS", "config_differences", "data_digest", "data_matches", "file_digest", "resolve_device",
-           "run_dir", "run_lock", "save_checkpoint", "load_checkpoint", "build_model", "model_from_checkpoint"]
+__all__ = ["CKPT_VERSION", "RUN_NEUTRAL_KEYS", "config_differences", "data_digest", "data_matches", "file_digest",
+           "resolve_device", "run_dir", "run_lock", "save_checkpoint", "load_checkpoint", "build_model",
+           "model_from_checkpoint"]
 
 
 CKPT_VERSION = 1
