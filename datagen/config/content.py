@@ -5,7 +5,7 @@ Training runs)."""
 
 from __future__ import annotations
 
-from .pipeline import PipelineConfig, content_settings, to_dict
+from .pipeline import PipelineConfig, content_settings, key_under, to_dict
 from .splits import PHYSICS, SPLITS
 
 __all__ = ["ADDED_KEYS", "lasting_content_settings"]
@@ -18,10 +18,6 @@ ADDED_KEYS = ("test.kind", "val.kind", "train_fuse.mesh_distractors")
 _PHYSICS_SECTION = "train_physics"
 
 
-def _under(key: str, roots) -> bool:
-    return any(key == r or key.startswith(r + ".") for r in roots)
-
-
 def lasting_content_settings(config: dict) -> dict:
     """The content settings (:func:`datagen.config.pipeline.content_settings`, {dotted key: value}) of a
     resolved config (a ``dataset.yaml``'s ``config``) less what an older datagen's dataset.yaml may lack and
@@ -29,8 +25,8 @@ def lasting_content_settings(config: dict) -> dict:
     has no images (count 0; the physics section only where no split makes physics scenes)."""
     flat = content_settings(config)
     defaults = content_settings(to_dict(PipelineConfig(objects=[])))
-    physics_used = any(flat.get(f"{s}.kind") == PHYSICS and flat.get(f"{s}.count") != 0 for s in ("test", "val"))
+    physics_used = any(flat.get(f"{s}.kind") == PHYSICS and flat.get(f"{s}.count") != 0 for s in SPLITS)
     empty = [s for s in SPLITS if flat.get(f"{s}.count") == 0 and not (s == _PHYSICS_SECTION and physics_used)]
     missing = object()
     return {k: v for k, v in flat.items()
-            if not (_under(k, empty) or (_under(k, ADDED_KEYS) and defaults.get(k, missing) == v))}
+            if not (key_under(k, empty) or (key_under(k, ADDED_KEYS) and defaults.get(k, missing) == v))}

@@ -476,9 +476,14 @@ def flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
+def key_under(key: str, roots) -> bool:
+    """Whether a dotted key is, or lies under, one of the dotted keys ``roots``."""
+    return any(key == r or key.startswith(r + ".") for r in roots)
+
+
 def output_neutral(key: str) -> bool:
     """Whether a dotted key is, or lies under, one of :data:`OUTPUT_NEUTRAL_KEYS`."""
-    return any(key == r or key.startswith(r + ".") for r in OUTPUT_NEUTRAL_KEYS)
+    return key_under(key, OUTPUT_NEUTRAL_KEYS)
 
 
 def content_settings(settings: dict) -> dict:

@@ -24,7 +24,7 @@ import yaml
 
 from datagen.bop.files import atomic_write_bytes
 from datagen.config.content import lasting_content_settings
-from datagen.config.pipeline import flatten, output_neutral
+from datagen.config.pipeline import content_settings
 
 from ..config import InnovTrainConfig, PVNetTrainConfig
 from ..errors import TrainError
@@ -57,6 +57,24 @@ def config_differences(old: dict, new: dict) -> list[str]:
     return out
 
 
+def _dataset_meta(root: str | Path) -> dict | None:
+    """A dataset's ``dataset.yaml`` as a mapping; None without one (or one that cannot be read)."""
+    try:
+        meta = yaml.safe_load((Path(root) / "dataset.yaml").read_text())
+    except (OSError, yaml.YAMLError):
+        return None
+    return meta if isinstance(meta, dict) else None
+
+
+def _digest(meta: dict, legacy: bool) -> str:
+    import hashlib
+    config = meta.get("config")
+    config = config if isinstance(config, dict) else {}
+    conf = content_settings(config) if legacy else lasting_content_settings(config)
+    key = {"config": conf, "seed": meta.get("seed"), "inputs": meta.get("inputs")}
+    return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
+
+
 def data_digest(root: str | Path, legacy: bool = False) -> str | None:
     """sha1 of what defines a datagen dataset's content in its ``dataset.yaml``: the resolved config's lasting
     content settings (:func:`datagen.config.content.lasting_content_settings`: less the output-neutral keys,
@@ -64,27 +82,17 @@ def data_digest(root: str | Path, legacy: bool = False) -> str | None:
     rewrites, and less what a newer datagen adds to the file without changing a byte), the seed and the input
     digests (not the package versions); None for a dataset without one (or one that cannot be read).
     ``legacy``: the digest earlier runs recorded (every content setting of the file as it is)."""
-    import hashlib
-    p = Path(root) / "dataset.yaml"
-    try:
-        meta = yaml.safe_load(p.read_text())
-    except (OSError, yaml.YAMLError):
-        return None
-    if not isinstance(meta, dict):
-        return None
-    config = meta.get("config") or {}
-    if legacy:
-        conf = {k: v for k, v in flatten(config).items() if not output_neutral(k)}
-    else:
-        conf = lasting_content_settings(config if isinstance(config, dict) else {})
-    key = {"config": conf, "seed": meta.get("seed"), "inputs": meta.get("inputs")}
-    return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
+    meta = _dataset_meta(root)
+    return None if meta is None else _digest(meta, legacy)
 
 
 def data_matches(recorded: str | None, root: str | Path) -> bool:
     """Whether a run's recorded data digest is that of the dataset at ``root`` now (as :func:`data_digest`
     takes it, or as earlier runs took it); True for a run that recorded none."""
-    return recorded is None or recorded in (data_digest(root), data_digest(root, legacy=True))
+    if recorded is None:
+        return True
+    meta = _dataset_meta(root)
+    return recorded in ((None,) if meta is None else (_digest(meta, False), _digest(meta, True)))
 
 
 def resolve_device(name: str = "auto") -> torch.device:
