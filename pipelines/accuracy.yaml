@@ -30,6 +30,11 @@ poses:
 backgrounds: {source: procedural}
 train_render: {count: 6000}
 train_fuse: {count: 6000}
+train_physics:           # physics scenes mixed into training (README, "Physics scenes"): chosen on val, AUC 0.529 against 0.513
+  count: 3000
+  views: 25
+  area_mm: 180.0
+  camera: {distance_mm: [450.0, 650.0], elevation_deg: [20.0, 60.0], lookat_jitter_mm: 20.0}
 val: {count: 200}
 test: {count: 300}
 generate: {workers: 2, scene_size: 200, shard_size: 50}
@@ -54,6 +59,10 @@ pvnet:
   objects: [1]
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
   zoom: {prob: 0.7, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
+  train_sources:          # the three training splits, one weight each
+    - {split: train_render, weight: 1.0}
+    - {split: train_fuse, weight: 1.0}
+    - {split: train_physics, weight: 1.0}
 innov:
   max_steps: 1000       # chosen on val against 300: PVNet + Innovation val AUC 0.618 against 0.589 (each at its best alpha)
   batch_size: 16
@@ -72,6 +81,10 @@ innov:
   objects: [1]
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
   zoom: {prob: 1.0, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
+  train_sources:          # the same as PVNet's
+    - {split: train_render, weight: 1.0}
+    - {split: train_fuse, weight: 1.0}
+    - {split: train_physics, weight: 1.0}
   T: 2
   alpha: 0.6
   gamma: 10.0

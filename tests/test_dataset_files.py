@@ -236,3 +236,24 @@ def test_a_linked_dataset_folder_is_refused_before_anything_is_written(cfg, tmp_
     with pytest.raises(GenerationError):
         write_dataset_files(cfg, out)
     assert list(elsewhere.iterdir()) == []
+
+
+def test_a_split_made_with_no_images_resumes_with_any_section_unless_another_split_reads_it(cfg):
+    """A split recorded with count 0 made no byte, so its section may change on resume (the split is made
+    then); the physics section is read by a physics test split too, and stays fixed while that split has images."""
+    out = Path(cfg.output)
+    write_dataset_files(cfg, out)                                   # val and train_physics: count 0
+    cfg.val.count, cfg.val.kind = 5, "physics"
+    cfg.train_physics.count, cfg.train_physics.area_mm = 3, 180.0
+    prepare_output(cfg, out, resume=True, overwrite=False)          # both made fresh
+    (out / "val").mkdir()                                           # a val split made by another config
+    with pytest.raises(GenerationError, match=r"keys that differ: val\.count, val\.kind$"):
+        prepare_output(cfg, out, resume=True, overwrite=False)
+    (out / "val").rmdir()
+    cfg.val.count, cfg.val.kind = 0, "occluded"
+    cfg.train_physics.count, cfg.train_physics.area_mm = 0, 200.0
+    cfg.test.kind = "physics"                                       # the test split's images read the section
+    write_dataset_files(cfg, out)
+    cfg.train_physics.count, cfg.train_physics.area_mm = 3, 250.0
+    with pytest.raises(GenerationError, match=r"keys that differ: train_physics\.area_mm, train_physics\.count$"):
+        prepare_output(cfg, out, resume=True, overwrite=False)

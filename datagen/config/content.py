@@ -8,7 +8,7 @@ from __future__ import annotations
 from .pipeline import PipelineConfig, content_settings, key_under, to_dict
 from .splits import PHYSICS, SPLITS
 
-__all__ = ["ADDED_KEYS", "lasting_content_settings"]
+__all__ = ["ADDED_KEYS", "lasting_content_settings", "unread_sections"]
 
 #: keys of a split's section added after datagen first wrote that section: a dataset.yaml without one (an older
 #: datagen's) was made as the key's default makes it
@@ -25,8 +25,15 @@ def lasting_content_settings(config: dict) -> dict:
     has no images (count 0; the physics section only where no split makes physics scenes)."""
     flat = content_settings(config)
     defaults = content_settings(to_dict(PipelineConfig(objects=[])))
-    physics_used = any(flat.get(f"{s}.kind") == PHYSICS and flat.get(f"{s}.count") != 0 for s in SPLITS)
-    empty = [s for s in SPLITS if flat.get(f"{s}.count") == 0 and not (s == _PHYSICS_SECTION and physics_used)]
+    empty = unread_sections(flat)
     missing = object()
     return {k: v for k, v in flat.items()
             if not (key_under(k, empty) or (key_under(k, ADDED_KEYS) and defaults.get(k, missing) == v))}
+
+
+def unread_sections(flat: dict) -> list[str]:
+    """The splits of ``flat`` (:func:`datagen.config.pipeline.content_settings` of a resolved config) whose
+    section no image reads: count 0, and for the physics section, no split with images makes physics scenes.
+    Their settings made no byte of the dataset."""
+    physics_used = any(flat.get(f"{s}.kind") == PHYSICS and flat.get(f"{s}.count") != 0 for s in SPLITS)
+    return [s for s in SPLITS if flat.get(f"{s}.count") == 0 and not (s == _PHYSICS_SECTION and physics_used)]

@@ -25,7 +25,7 @@ from ..bop.layout import (
     remove_datagen_entries,
 )
 from ..bop.runlock import RUN_FILE, GenerationError
-from ..config.content import ADDED_KEYS
+from ..config.content import ADDED_KEYS, unread_sections
 from ..config.pipeline import PipelineConfig, content_settings, to_dict
 from ..config.splits import SPLITS
 from ..models.model_files import models_info_entry, write_bop_ply
@@ -160,7 +160,8 @@ def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool
                    inputs: dict | None = None) -> None:
     """Check the output folder: empty, or ``overwrite`` (a datagen dataset: cleared of what datagen wrote),
     or ``resume`` with the same config and inputs (a dataset made before a split existed, such as the val
-    split, resumes with any section of that split: the split is made; one made before a key of
+    split, or with none of its images (count 0, its section read by no other split's images), resumes with any
+    section of that split: the split is made; one made before a key of
     :data:`ADDED_KEYS` existed, such as ``test.kind``, resumes with it at its default; one made before input
     digests were stored resumes with a warning). ``inputs``: :func:`datagen.run.inputs.input_digests` of
     ``cfg`` (computed when None)."""
@@ -182,9 +183,10 @@ def prepare_output(cfg: PipelineConfig, out: Path, resume: bool, overwrite: bool
             old = read_dataset_yaml(out)
             new = resolved_config(cfg)
             old_cfg = dict(old.get("config") or {})
-            for split in SPLITS:                # made before the split existed: the split is made fresh
-                if split not in old_cfg and not (out / split).exists():
-                    old_cfg[split] = new[split]
+            unread = unread_sections(content_settings(old_cfg))
+            for split in SPLITS:                # made before the split existed, or with none of its images
+                if (split not in old_cfg or split in unread) and not (out / split).exists():
+                    old_cfg[split] = new[split]  # (count 0, its section read by no image): made fresh
             _fill_added_keys(old_cfg, new)
             diff = config_differences(old_cfg, new)
             if diff:
