@@ -53,6 +53,22 @@ def test_changed_data_is_refused(setup, capsys):
     assert "the data" in capsys.readouterr().err
 
 
+def test_changed_data_of_another_training_source_is_refused(setup, tmp_path, capsys):
+    """A source in another dataset (train_sources with a root) is part of the run's data: its dataset.yaml's
+    digest is recorded and a change refuses the run, naming the source."""
+    data, runs, pipeline = setup
+    other = write_tiny_bop(tmp_path / "other", n_images=8, split="train_render", seed=2)
+    (other / "dataset.yaml").write_text("seed: 5\nversions: {torch: '2.13'}\n")
+    sources = [{"split": "train_render"}, {"root": str(other), "split": "train_render"}]
+    assert _train(pipeline(train_sources=sources), runs) == 0
+    (other / "dataset.yaml").write_text("seed: 5\nversions: {torch: '2.14'}\n")   # other packages: same data
+    assert _train(pipeline(train_sources=sources), runs) == 0
+    (other / "dataset.yaml").write_text("seed: 6\nversions: {torch: '2.14'}\n")
+    assert _train(pipeline(train_sources=sources), runs) != 0
+    err = capsys.readouterr().err
+    assert f"the data of train_sources[1] ({other}/dataset.yaml changed)" in err and len(err.strip().splitlines()) == 1
+
+
 def test_resume_with_other_settings_and_truncated_checkpoint(setup, capsys):
     data, runs, pipeline = setup
     assert _train(pipeline(), runs) == 0

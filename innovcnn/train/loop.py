@@ -207,6 +207,9 @@ def _start(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, rdir, ckpt
     (epoch, step, batch in epoch) to start from)."""
     torch.manual_seed(tc.seed)
     ds, sources_note = _training_data(data_root, obj_id, tc, rdir, fps, write=rank == 0)
+    for src in (sources_note or {}).get("sources", []):
+        if Path(src["root"]) != Path(data_root):   # another dataset: its digest, checked when the run is reused
+            src["data_digest"] = data_digest(src["root"])
     K = ds.num_keypoints
     prec = resolve_precision(tc.precision, dev, "auto" if tc.channels_last is None else tc.channels_last)
     stepper = STEPS[kind](tc, K, dev, prec)
