@@ -196,7 +196,8 @@ def main():
     timings["evaluate_s"] = round(time.perf_counter() - t, 1)
     res = {"summaries": rep["summaries"], "report": rep["report"], "timings": timings}
     print(f"pipeline: {args.pipeline}")
-    print(f"data: {cfg.train_render.count} rendered + {cfg.train_fuse.count} fused per object, "
+    physics = f", {cfg.train_physics.count} physics images" if cfg.train_physics.count else ""
+    print(f"data: {cfg.train_render.count} rendered + {cfg.train_fuse.count} fused per object{physics}, "
           f"val {cfg.val.count}, test {cfg.test.count} images")
     for kind, tc in (("pvnet", pv), ("innov", inn)):
         done = [json.loads(p.read_text()) for p in sorted((runs / kind).glob("obj_*/done.json"))]

@@ -55,13 +55,13 @@ pvnet:
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
   zoom: {prob: 0.7, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
 innov:
-  max_steps: 200
-  batch_size: 16
+  max_steps: 400        # batch 8: as many images as 200 steps of 16 in about the same time, twice the updates
+  batch_size: 8
   lr: 0.001
   lr_schedule: cosine
   loss_beta: 0.0
   lr_min: 0.00001
-  warmup_steps: 20
+  warmup_steps: 40
   height: 96
   width: 128
   net_width: 0.5
