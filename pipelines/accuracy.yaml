@@ -8,7 +8,10 @@
 # the batch (loss_norm: batch, chosen on this problem's `val` in session 4: final val AUC 0.303 against 0.271),
 # bf16 autocast and channels_last where the CPU has bf16 units (fp32 + channels_last elsewhere), a cosine
 # schedule that reaches its floor at max_steps and the zoomed second pass (70% of the training samples are
-# crops around the object's box; at test time PVNet runs again on such a crop around its own first-pass mask).
+# crops around the object's box; at test time PVNet runs again on such a crop around its own first-pass mask),
+# and physics scenes (train_physics: the three objects dropped on a textured plane among distractors, 120 scenes
+# of 25 views) mixed into both trainings as a third source of equal weight (chosen on `val` against the two
+# splits alone: final val AUC 0.529 against 0.513; README, "Physics scenes").
 # Settings are chosen on `val`; `test` is only reported. Paths are relative to this file.
 seed: 1
 output: ../out/accuracy
