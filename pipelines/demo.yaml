@@ -55,7 +55,7 @@ pvnet:
   augment: {scale: [0.9, 1.1], rotation_deg: 10.0, min_visible: 0.9}
   zoom: {prob: 0.7, fill: 0.7, fill_jitter: [0.8, 1.2], shift: 0.1}
 innov:
-  max_steps: 400        # batch 8: as many images as 200 steps of 16 in about the same time, twice the updates
+  max_steps: 370        # batch 8 (a step 0.54x the time of one of 16): the time of 200 steps of 16, 1.85x the updates
   batch_size: 8
   lr: 0.001
   lr_schedule: cosine
