@@ -76,7 +76,7 @@ innov:
 evaluate:
   objects: [1]
   pnp: iterative       # chosen on val: PVNet ADD(-S) 66% / AUC 0.802 against 49% / 0.735 for pnp: uncertainty
-  alpha: 0.1           # on val (this demo's models): 0.05 / 0.1 / 0.2 give PVNet + Innovation 54 / 54 / 53%, AUC 0.777 / 0.777 / 0.775
+  alpha: 0.2           # on val (this demo's models): 0.05 / 0.1 / 0.2 / 0.3 give PVNet + Innovation 59 / 59 / 63 / 57%, AUC 0.781 / 0.786 / 0.788 / 0.782 (PVNet 59%, 0.771)
   t_max: 12
   record_every: 2
   overlays: 4
