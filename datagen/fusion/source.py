@@ -29,7 +29,10 @@ __all__ = ["ComposeError", "SourceInstance", "Cutout", "SourcePool", "get_pool",
 
 _POOL_KEY = "compose.pool"
 _SRC_PAD = 2                      # source crop margin (px) around the mask, for linear interpolation
-_DEFAULT_CACHE_MB = 256.0
+# decoded crops kept per worker: 96 MiB keeps a fusion worker's growth under the 300 MB at which loky restarts a
+# worker as leaking (256 MiB did, in the demo's generation, with a warning), and was as fast there (37-39 s
+# either way for the demo's 1,500 fused images on one worker: 4,500 sources, little reuse)
+_DEFAULT_CACHE_MB = 96.0
 
 
 class ComposeError(DatagenError, ValueError):
