@@ -135,8 +135,8 @@ def check_run_matches(rdir: Path, tc, data: Path, pvnet_ckpt: Path | None = None
     diff = config_differences(rec["train"], to_dict(tc))
     if not data_matches(rec.get("data_digest"), data):
         diff.append("the data (dataset.yaml changed)")
-    sources = rec.get("sources") if isinstance(rec.get("sources"), dict) else {}
-    for i, src in enumerate(sources.get("sources") or []):
+    sources = rec.get("sources")
+    for i, src in enumerate((sources.get("sources") if isinstance(sources, dict) else None) or []):
         if isinstance(src, dict) and "data_digest" in src and not data_matches(src["data_digest"], src.get("root", "")):
             diff.append(f"the data of train_sources[{i}] ({src.get('root')}/dataset.yaml changed)")
     if pvnet_ckpt is not None:
