@@ -127,9 +127,12 @@ class ValidationHook(Hook):
         self.metrics = metrics
 
     def _validate(self, run):
-        t_val = time.perf_counter()
+        run.clock.mark()
+        t_val, stopped = time.perf_counter(), run.clock.stopped_s
         v = run.stepper.validate(run.model, run.data_root, run.obj_id)
-        run.clock.val_s += time.perf_counter() - t_val
+        # a stop during validation is counted once, as stopped
+        run.clock.val_s += time.perf_counter() - t_val - (run.clock.stopped_s - stopped)
+        run.clock.mark()
         return v
 
     def after_step(self, run) -> None:

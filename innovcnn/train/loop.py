@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,17 +52,48 @@ __all__ = ["train", "Run", "Clock"]
 
 class Clock:
     """Seconds of a run: since this process started training it (``t_start``), before a resume (``prior_s``),
-    spent waiting for batches (``data_s``) and validating (``val_s``, left out of the training time)."""
+    spent waiting for batches (``data_s``), validating (``val_s``) and stopped (``stopped_s``: SIGSTOP, a
+    cluster's suspend), the last two left out of the training time.
+
+    A stop is seen when the process continues (SIGCONT, :meth:`continued`): the time since the last
+    :meth:`mark` (each batch, and validation's start and end) counts as stopped, so a pause loses at most the
+    one step it fell in from the training time."""
 
     def __init__(self, prior_s: float = 0.0):
         self.t_start = time.perf_counter()
         self.prior_s = float(prior_s)
         self.data_s = 0.0
         self.val_s = 0.0
+        self.stopped_s = 0.0
+        self._mark = self.t_start
+
+    def mark(self) -> None:
+        """Now is a point the process was running at."""
+        self._mark = time.perf_counter()
+
+    def continued(self, *_signal) -> None:
+        """The process was stopped since the last mark and runs again (a SIGCONT handler)."""
+        now = time.perf_counter()
+        self.stopped_s += now - self._mark
+        self._mark = now
 
     def train_s(self) -> float:
-        """Training seconds of the run so far: this process's, validation left out, and those before a resume."""
-        return self.prior_s + time.perf_counter() - self.t_start - self.val_s
+        """Training seconds of the run so far: this process's, validation and stops left out, and those before
+        a resume."""
+        return self.prior_s + time.perf_counter() - self.t_start - self.val_s - self.stopped_s
+
+    @contextlib.contextmanager
+    def watching_stops(self):
+        """Count the stops of this process while the block runs (a SIGCONT handler; in the main thread only,
+        where Python runs signal handlers; elsewhere stops count as training time, as before)."""
+        if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "SIGCONT"):
+            yield
+            return
+        before = signal.signal(signal.SIGCONT, self.continued)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGCONT, before)
 
     def batches(self, it, dev: torch.device):
         """The batches of ``it`` on ``dev`` (:func:`batch_to_device`), the time spent waiting for each added to
@@ -74,6 +107,7 @@ class Clock:
                 except StopIteration:
                     return
                 self.data_s += time.perf_counter() - t
+                self.mark()
                 yield b
         finally:                       # a loop left early stops the loader's prefetch thread now
             close = getattr(it, "close", None)
@@ -195,7 +229,8 @@ def train(kind: str, data_root: str | Path, out: str | Path, obj_id: int, tc, pi
         with run_lock(rdir) if rank == 0 else contextlib.nullcontext():
             run, ds, position = _start(kind, data_root, obj_id, tc, rank, world, dev, rank_batch, rdir, ckpt_path,
                                        workers, pipeline_dict, resume, pvnet_ckpt, fps)
-            return _loop(run, ds, position, workers, rank_batch, lr_factor, ckpt_path, progress)
+            with run.clock.watching_stops():
+                return _loop(run, ds, position, workers, rank_batch, lr_factor, ckpt_path, progress)
     finally:
         torch.set_num_threads(threads_before)
 
@@ -314,13 +349,13 @@ def _loop(run: Run, ds, position: tuple, workers: int, rank_batch: int, lr_facto
         for h in hooks:
             h.close()
     last_loss = None if last_loss_t is None else float(last_loss_t)
-    secs = time.perf_counter() - run.clock.t_start - run.clock.val_s
+    secs = time.perf_counter() - run.clock.t_start - run.clock.val_s - run.clock.stopped_s
     barrier(run.world)                 # every rank has finished and rank 0 has saved
     summary = {"kind": run.kind, "obj_id": run.obj_id, "rank": run.rank, "steps": run.step, "seconds": round(secs, 1),
                "device": str(dev), "precision": run.prec.name, "validation_seconds": round(run.clock.val_s, 1),
                "first_loss": first_loss, "last_loss": last_loss, "checkpoint": str(ckpt_path), "samples": len(ds),
                "threads": run.threads, "loader_workers": workers, "data_wait_s": round(run.clock.data_s, 1),
-               "steps_this_run": run.step - steps0,
+               "stopped_s": round(run.clock.stopped_s, 1), "steps_this_run": run.step - steps0,
                "budget": run.saved_budget or run.budget()}
     log.info("%s object %d: %d steps in %.1f s on %s, loss %.4g -> %.4g", run.kind, run.obj_id, run.step, secs, dev,
              first_loss or float("nan"), last_loss or float("nan"))
