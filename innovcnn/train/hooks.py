@@ -127,13 +127,8 @@ class ValidationHook(Hook):
         self.metrics = metrics
 
     def _validate(self, run):
-        run.clock.mark()
-        t_val, stopped = time.perf_counter(), run.clock.stopped_s
-        v = run.stepper.validate(run.model, run.data_root, run.obj_id)
-        # a stop during validation is counted once, as stopped
-        run.clock.val_s += time.perf_counter() - t_val - (run.clock.stopped_s - stopped)
-        run.clock.mark()
-        return v
+        with run.clock.validating():
+            return run.stepper.validate(run.model, run.data_root, run.obj_id)
 
     def after_step(self, run) -> None:
         every = run.tc.val_every_steps

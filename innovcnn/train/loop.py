@@ -83,6 +83,17 @@ class Clock:
         return self.prior_s + time.perf_counter() - self.t_start - self.val_s - self.stopped_s
 
     @contextlib.contextmanager
+    def validating(self):
+        """Time the block as validation (``val_s``), less any stop within it, which counts once, as stopped."""
+        self.mark()
+        t, stopped = time.perf_counter(), self.stopped_s
+        try:
+            yield
+        finally:
+            self.val_s += time.perf_counter() - t - (self.stopped_s - stopped)
+            self.mark()
+
+    @contextlib.contextmanager
     def watching_stops(self):
         """Count the stops of this process while the block runs (a SIGCONT handler; in the main thread only,
         where Python runs signal handlers; elsewhere stops count as training time, as before)."""
@@ -349,7 +360,7 @@ def _loop(run: Run, ds, position: tuple, workers: int, rank_batch: int, lr_facto
         for h in hooks:
             h.close()
     last_loss = None if last_loss_t is None else float(last_loss_t)
-    secs = time.perf_counter() - run.clock.t_start - run.clock.val_s - run.clock.stopped_s
+    secs = run.clock.train_s() - run.clock.prior_s
     barrier(run.world)                 # every rank has finished and rank 0 has saved
     summary = {"kind": run.kind, "obj_id": run.obj_id, "rank": run.rank, "steps": run.step, "seconds": round(secs, 1),
                "device": str(dev), "precision": run.prec.name, "validation_seconds": round(run.clock.val_s, 1),
